@@ -1,0 +1,1 @@
+"""Controllers: functions of (model, parameters, state, inputs, t, dt); no clock, no I/O."""

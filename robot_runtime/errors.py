@@ -1,0 +1,58 @@
+"""Every exception the runtime raises, under one root class.
+
+Messages name the file, key, joint or device and the offending value, so the command line can
+print them as they are and exit with status 2 (bad input) or 1 (a fault during a run).
+"""
+
+from __future__ import annotations
+
+
+class RobotRuntimeError(Exception):
+    """Root of all errors raised by this project."""
+
+
+class ConfigError(RobotRuntimeError):
+    """A configuration file (robot, controller, scenario) is missing, malformed or invalid.
+
+    Attributes:
+        path: the file concerned (``"<none>"`` when the value came from the command line).
+        key: dotted key inside the file, empty when the whole file is at fault.
+        value: the offending value as written, or ``None``.
+        reason: what is wrong, in words.
+    """
+
+    def __init__(self, path: str, key: str, value: object, reason: str) -> None:
+        self.path = path
+        self.key = key
+        self.value = value
+        self.reason = reason
+        where = path if not key else f"{path}: {key}"
+        shown = "" if value is None else f" = {value!r}"
+        super().__init__(f"{where}{shown}: {reason}")
+
+
+class UnknownNameError(ConfigError):
+    """A robot, controller or scenario name that matches no file."""
+
+
+class ControlError(RobotRuntimeError):
+    """The controller cannot produce a valid command (the loop goes to its safe state)."""
+
+
+class UnreachablePoseError(ControlError):
+    """Inverse kinematics has no solution: a chain cannot reach the asked point.
+
+    Attributes:
+        chain: which chain (``"fore leg"``, ``"hinder leg"``, ``"arm"``).
+        distance_m: distance between the chain's ends that was asked for.
+        reach_m: the interval of distances the chain can span, ``(min, max)``.
+    """
+
+    def __init__(self, chain: str, distance_m: float, reach_m: tuple[float, float]) -> None:
+        self.chain = chain
+        self.distance_m = distance_m
+        self.reach_m = reach_m
+        super().__init__(
+            f"unreachable pose: the {chain} would need to span {distance_m:.4f} m, "
+            f"but it reaches only {reach_m[0]:.4f}..{reach_m[1]:.4f} m"
+        )

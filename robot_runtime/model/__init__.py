@@ -1,0 +1,1 @@
+"""Robot model: immutable constants built once from a description, and pure functions on them."""

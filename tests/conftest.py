@@ -1,0 +1,24 @@
+"""Shared fixtures: the paper humanoid's model and controller parameters."""
+
+from __future__ import annotations
+
+import pytest
+
+from robot_runtime.control.params import ControllerParams, load_params
+from robot_runtime.description import RobotDescription, load_description
+from robot_runtime.model.sagittal import SagittalModel
+
+
+@pytest.fixture(scope="session")
+def paper_description() -> RobotDescription:
+    return load_description("paper_humanoid")
+
+
+@pytest.fixture(scope="session")
+def paper_model(paper_description: RobotDescription) -> SagittalModel:
+    return SagittalModel.from_description(paper_description)
+
+
+@pytest.fixture(scope="session")
+def paper_params() -> ControllerParams:
+    return load_params("paper_table2")
