@@ -381,7 +381,7 @@ class PaperController:
         za = [az, az]
         if phase != DOUBLE_SUPPORT:
             tau = t - self._t0
-            t1 = p.transfer_time
+            t1 = p.phase_i_time
             t2 = t1 + p.single_support_time
             if tau >= p.step_time:
                 self._finish_step(t)
@@ -414,11 +414,11 @@ class PaperController:
             lo = min(f0, f1) - m.ankle_from_heel
             hi = max(f0, f1) - m.ankle_from_heel + m.foot_length
             if phase == PHASE_I:
-                s = ramp(p.zmp_ramp, (t - self._t0) / p.transfer_time)
+                s = ramp(p.zmp_ramp, (t - self._t0) / p.phase_i_time)
                 xzd = self._xzd0 + (self._xzd_sole - self._xzd0) * s
             elif phase == PHASE_III:
-                tau3 = t - self._t0 - p.transfer_time - p.single_support_time
-                s = ramp(p.zmp_ramp, tau3 / p.transfer_time)
+                tau3 = t - self._t0 - p.phase_i_time - p.single_support_time
+                s = ramp(p.zmp_ramp, tau3 / p.phase_iii_time)
                 xzd = self._xzd_sole + (self._xzd1 - self._xzd_sole) * s
             else:
                 xzd = 0.5 * (lo + hi)

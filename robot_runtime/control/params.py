@@ -8,7 +8,6 @@ Vectors are ``(x, z)``: world x forward, z up (the paper's x and y).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 from robot_runtime.config import Table, load_toml, resolve
 
@@ -43,7 +42,9 @@ class ControllerParams:
             the support centre advances w_s per step and the swing foot travels 2 w_s;
             ``swing_travel``: the swing foot travels w_s (stance w_s / 2, advance w_s / 2).
         step_time: t_s, phases I-III (s).
-        single_support_time: t_w, phase II (s); phases I and III share the rest equally.
+        single_support_time: t_w, phase II (s).
+        phase_i_fraction: share of ``t_s - t_w`` spent in phase I (the rest is phase III);
+            0.5 splits it equally.
         swing_height: apex of the swing foot's half-ellipse above the ground (m).
         zmp_ramp: shape of the desired-ZMP moves in phases I and III.
         swing_timing: time law of the ellipse's angle in phase II.
@@ -75,6 +76,7 @@ class ControllerParams:
     step_length_meaning: str
     step_time: float
     single_support_time: float
+    phase_i_fraction: float
     swing_height: float
     zmp_ramp: str
     swing_timing: str
@@ -88,9 +90,14 @@ class ControllerParams:
     step_directions: str
 
     @property
-    def transfer_time(self) -> float:
-        """Duration of phase I and of phase III (s)."""
-        return 0.5 * (self.step_time - self.single_support_time)
+    def phase_i_time(self) -> float:
+        """Duration of phase I (s)."""
+        return self.phase_i_fraction * (self.step_time - self.single_support_time)
+
+    @property
+    def phase_iii_time(self) -> float:
+        """Duration of phase III (s)."""
+        return (1.0 - self.phase_i_fraction) * (self.step_time - self.single_support_time)
 
     @property
     def stance_length(self) -> float:
@@ -117,10 +124,10 @@ def load_params(name_or_path: str) -> ControllerParams:
             inconsistent timings; the message names the file, the key and the value.
     """
     path = resolve("controllers", name_or_path)
-    return parse_params(load_toml(path), path)
+    return parse_params(load_toml(path), str(path))
 
 
-def parse_params(root: Table, path: Path) -> ControllerParams:
+def parse_params(root: Table, source: str) -> ControllerParams:
     """Build :class:`ControllerParams` from a parsed TOML table."""
     root.text("summary", "")
     arm = root.table("arm")
@@ -149,6 +156,7 @@ def parse_params(root: Table, path: Path) -> ControllerParams:
     single = st.number("single_support_s", positive=True)
     if single >= step_time:
         raise st.error("single_support_s", single, f"must be shorter than time_s ({step_time})")
+    phase_i_fraction = st.number("phase_i_fraction", 0.5, lo=0.05, hi=0.95)
     swing_height = st.number("swing_height_m", positive=True)
     zmp_ramp = st.text("zmp_ramp", "cosine", choices=RAMPS)
     swing_timing = st.text("swing_timing", "cosine", choices=RAMPS)
@@ -166,7 +174,7 @@ def parse_params(root: Table, path: Path) -> ControllerParams:
     directions = ju.text("directions", "both", choices=DIRECTIONS)
     root.finish()
     return ControllerParams(
-        source=str(path),
+        source=source,
         arm_law=arm_law,
         m_e=m_e,
         d_e=d_e,
@@ -184,6 +192,7 @@ def parse_params(root: Table, path: Path) -> ControllerParams:
         step_length_meaning=meaning,
         step_time=step_time,
         single_support_time=single,
+        phase_i_fraction=phase_i_fraction,
         swing_height=swing_height,
         zmp_ramp=zmp_ramp,
         swing_timing=swing_timing,
