@@ -56,3 +56,39 @@ class UnreachablePoseError(ControlError):
             f"unreachable pose: the {chain} would need to span {distance_m:.4f} m, "
             f"but it reaches only {reach_m[0]:.4f}..{reach_m[1]:.4f} m"
         )
+
+
+class HalError(RobotRuntimeError):
+    """Raised by a hardware-abstraction-layer device (real driver or simulated device).
+
+    Attributes:
+        device: the device or port, e.g. ``"servo bus /dev/ttyUSB0"`` or ``"F/T sensor"``.
+    """
+
+    def __init__(self, device: str, message: str) -> None:
+        self.device = device
+        super().__init__(f"{device}: {message}")
+
+
+class LifecycleError(HalError):
+    """A call not allowed in the device's lifecycle state (e.g. ``write`` while inactive)."""
+
+
+class CommunicationError(HalError):
+    """The link to a device failed: timeout, corrupted reply, port gone."""
+
+
+class DeviceFaultError(HalError):
+    """A device reports a hardware fault (overheat, overload, ...).
+
+    Attributes:
+        joint: the joint concerned, if any.
+    """
+
+    def __init__(self, device: str, message: str, joint: str | None = None) -> None:
+        self.joint = joint
+        super().__init__(device, message)
+
+
+class SafetyError(RobotRuntimeError):
+    """The safety stage refused a command or the robot left its safe envelope (e.g. a fall)."""

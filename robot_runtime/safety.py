@@ -1,0 +1,108 @@
+"""The safety stage between the controller and a body: every joint command passes through it.
+
+Per tick, :meth:`SafetyStage.apply` takes the requested goal positions and returns what may be
+sent: a command with any non-finite value is refused whole (the last sent command is held);
+each goal is clamped to its joint limits, then to a per-tick step of ``max_velocity * dt`` from
+the last sent goal.  The stage counts what it changed (:class:`SafetyCounters`).  Re-arming
+never jumps: :meth:`SafetyStage.resync` restarts from measured positions, so the step limit
+ramps toward whatever the controller asks next.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robot_runtime.description import RobotDescription
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyLimits:
+    """Per-joint limits in the bus's joint order: position (rad) and speed (rad/s)."""
+
+    joint_names: tuple[str, ...]
+    lower_rad: FloatArray
+    upper_rad: FloatArray
+    max_velocity_radps: FloatArray
+
+    @classmethod
+    def from_description(
+        cls, d: RobotDescription, max_velocity_radps: float | None = None
+    ) -> SafetyLimits:
+        """Limits from a description's joints; the speed limit is each joint's
+        ``max_velocity_radps`` unless one value is given for all."""
+        n = len(d.joints)
+        lower = np.array([j.lower_rad for j in d.joints])
+        upper = np.array([j.upper_rad for j in d.joints])
+        if max_velocity_radps is not None:
+            vel = np.full(n, max_velocity_radps)
+        else:
+            vel = np.array([j.max_velocity_radps for j in d.joints])
+        return cls(d.joint_names, lower, upper, vel)
+
+
+@dataclass(slots=True)
+class SafetyCounters:
+    """What the stage changed since it was made: ticks with a refused (non-finite) command,
+    joint-ticks clamped to a position limit, joint-ticks clamped by the step limit."""
+
+    refused_nonfinite: int = 0
+    clamped_limit: int = 0
+    clamped_step: int = 0
+
+
+class SafetyStage:
+    """Command limiting (see the module docstring).  Real-time safe: no allocation per tick."""
+
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+        n = len(limits.joint_names)
+        self.last_sent = np.full(n, math.nan)
+        self.requested = np.full(n, math.nan)
+        self._sent = np.full(n, math.nan)
+        self._tmp = np.empty(n)
+        self._lo = np.empty(n)
+        self._hi = np.empty(n)
+        self.counters = SafetyCounters()
+        self.limited_last_tick = False
+
+    def resync(self, measured_rad: FloatArray) -> None:
+        """Start again from measured joint positions (after enable, a fault or a reconnect);
+        positions outside the limits are brought inside."""
+        np.clip(measured_rad, self.limits.lower_rad, self.limits.upper_rad, out=self.last_sent)
+
+    def apply(self, requested_rad: FloatArray, dt: float) -> FloatArray:
+        """The command that may be sent this tick (rad); ``dt`` is the period (s).
+
+        Raises:
+            RuntimeError: :meth:`resync` was never called (there is no last command to hold).
+        """
+        last = self.last_sent
+        if not np.all(np.isfinite(last)):
+            raise RuntimeError("safety stage used before resync() with measured positions")
+        self.requested[:] = requested_rad
+        sent = self._sent
+        if not np.all(np.isfinite(self.requested)):
+            self.counters.refused_nonfinite += 1
+            sent[:] = last
+            self.limited_last_tick = True
+            return sent
+        lim = self.limits
+        np.clip(self.requested, lim.lower_rad, lim.upper_rad, out=sent)
+        n_limit = int(np.count_nonzero(sent != self.requested))
+        step, lo, hi = self._tmp, self._lo, self._hi
+        np.multiply(lim.max_velocity_radps, dt, out=step)
+        np.subtract(last, step, out=lo)
+        np.add(last, step, out=hi)
+        n_step = int(np.count_nonzero(sent < lo) + np.count_nonzero(sent > hi))
+        np.clip(sent, lo, hi, out=sent)
+        self.counters.clamped_limit += n_limit
+        self.counters.clamped_step += n_step
+        self.limited_last_tick = bool(n_limit or n_step)
+        last[:] = sent
+        return sent
