@@ -219,6 +219,16 @@ class Table:
         self._children.append(child)
         return child
 
+    def detached(self, name: str) -> Table | None:
+        """A sub-table validated later by another layer (its owner calls :meth:`finish`);
+        ``None`` when absent."""
+        raw = self._raw(name, None)
+        if raw is None:
+            return None
+        if not isinstance(raw, dict):
+            raise self.error(name, raw, "must be a table")
+        return Table(raw, self.path, self.key(name))
+
     def tables(self, name: str) -> Iterator[Table]:
         """An array of tables (``[[name]]``)."""
         raw = self._raw(name, _REQUIRED)
@@ -233,7 +243,7 @@ class Table:
         """Raise on keys present in the file that nothing read (typos, stale options)."""
         for name in self._data:
             if name not in self._used:
-                raise self.error(name, None, "unknown key")
+                raise self.error(name, self._data[name], "unknown key")
         for child in self._children:
             child.finish()
 

@@ -12,7 +12,9 @@ from robot_runtime.config import Table, load_toml, resolve
 from robot_runtime.control.params import ARM_LAWS
 
 FORCE_PROFILES = ("none", "constant")
-CLOCKS = ("lockstep",)
+CLOCKS = ("lockstep", "realtime")
+#: Where a scenario runs: the paper's ideal body, or the MuJoCo sim backend.
+BACKENDS = ("kinematic", "mujoco")
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,7 +39,12 @@ class ForceProfile:
 @dataclass(frozen=True, slots=True)
 class Scenario:
     """A run: names of the robot and controller, the task and the force, duration (s) and
-    control rate (Hz); ``arm_law`` overrides the controller's when not empty."""
+    control rate (Hz); ``arm_law`` overrides the controller's when not empty.
+
+    ``backend`` is ``kinematic`` (the paper's ideal position-controlled body, ``force`` applies)
+    or ``mujoco`` (the physics sim; ``operator`` holds the push profile, validated by the sim
+    backend); ``physics_dt_s`` is the MuJoCo time step and ``seed`` seeds every random draw.
+    """
 
     name: str
     source: str
@@ -51,6 +58,10 @@ class Scenario:
     tip_velocity_mps: tuple[float, float]
     tip_start_m: tuple[float, float] | None
     force: ForceProfile
+    backend: str = "kinematic"
+    physics_dt_s: float = 0.001
+    seed: int = 0
+    operator: Table | None = None
 
     @property
     def control_dt_s(self) -> float:
@@ -65,6 +76,10 @@ class Scenario:
     def with_duration(self, duration_s: float) -> Scenario:
         """A copy with another length (s)."""
         return replace(self, duration_s=duration_s)
+
+    def with_seed(self, seed: int) -> Scenario:
+        """A copy with another seed."""
+        return replace(self, seed=seed)
 
 
 def load_scenario(name_or_path: str) -> Scenario:
@@ -87,6 +102,24 @@ def parse_scenario(root: Table, path: Path) -> Scenario:
     duration = sc.number("duration_s", positive=True)
     rate = sc.number("control_rate_hz", positive=True, hi=100000.0)
     clock = sc.text("clock", "lockstep", choices=CLOCKS)
+    backend = sc.text("backend", "kinematic", choices=BACKENDS)
+    physics_dt = sc.number("physics_dt_s", 0.001, positive=True, hi=0.01)
+    seed = sc.integer("seed", 0, lo=0)
+    operator = root.detached("operator")
+    if backend == "mujoco" and 1.0 / rate < physics_dt * (1.0 - 1e-9):
+        raise sc.error(
+            "physics_dt_s",
+            physics_dt,
+            f"must not exceed the control period 1/control_rate_hz = {1.0 / rate} s",
+        )
+    ratio = (1.0 / rate) / physics_dt
+    if backend == "mujoco" and abs(ratio - round(ratio)) > 1e-6:
+        raise sc.error(
+            "physics_dt_s",
+            physics_dt,
+            f"the control period {1.0 / rate} s must be "
+            f"a whole number of physics steps of {physics_dt} s",
+        )
     arm_law = sc.text("arm_law", "")
     if arm_law and arm_law not in ARM_LAWS:
         raise sc.error("arm_law", arm_law, "must be one of " + ", ".join(ARM_LAWS))
@@ -118,4 +151,8 @@ def parse_scenario(root: Table, path: Path) -> Scenario:
         force=ForceProfile(
             profile, (force[0], force[1]), moment, f_start, f_end, (desired[0], desired[1])
         ),
+        backend=backend,
+        physics_dt_s=physics_dt,
+        seed=seed,
+        operator=operator,
     )

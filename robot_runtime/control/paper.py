@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass
 
 from robot_runtime.control.params import ControllerParams
-from robot_runtime.errors import UnreachablePoseError
+from robot_runtime.errors import ControlError, UnreachablePoseError
 from robot_runtime.model.sagittal import Pose, SagittalModel, evaluate
 
 DOUBLE_SUPPORT = 0
@@ -43,7 +43,7 @@ def ramp(shape: str, s: float) -> float:
     if shape == "cosine":
         return 0.5 - 0.5 * math.cos(math.pi * s)
     if shape == "quintic":
-        return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+        return min(1.0, s * s * s * (10.0 + s * (-15.0 + 6.0 * s)))
     return s
 
 
@@ -67,6 +67,7 @@ class ControllerOutput:
         "com_x",
         "feet_x",
         "joint_angles",
+        "lean",
         "margin",
         "phase",
         "pose",
@@ -112,6 +113,7 @@ class ControllerOutput:
         self.u_m1 = self.u_m2_forward = self.u_m2_backward = nan
         self.w_norm = nan
         self.joint_angles: tuple[float, ...] = (nan,) * 8
+        self.lean = 0.0
         self.pose = Pose()
 
 
@@ -168,17 +170,23 @@ class PaperController:
         zs = p.shoulder_height + self._ground
         if tip_start is None:
             xs, zs = mid, zs
-            for _ in range(3):  # fixed point: tip at the ideal offset of the optimal shoulder
+            for _ in range(200):  # fixed point: tip at the ideal offset of the optimal shoulder
                 xe, ze = xs - p.rbar_e[0], zs - p.rbar_e[1]
-                _, xs, zs = self.minimise(
+                _, xn, zn = self.minimise(
                     xs, zs, self.feet[0], self.feet[1], centre, mid, xe, ze, 0.0, 0.0, 0.0, 50
                 )
+                done = abs(xn - xs) + abs(zn - zs) < 1e-13
+                xs, zs = xn, zn
+                if done:
+                    break
             xe, ze = xs - p.rbar_e[0], zs - p.rbar_e[1]
         else:
             xe, ze = tip_start[0] - self.anchor_x, tip_start[1]
-            _, xs, zs = self.minimise(
-                mid, zs, self.feet[0], self.feet[1], centre, mid, xe, ze, 0.0, 0.0, 0.0, 50
-            )
+            xs = mid
+        # the shoulder starts at rest at the optimum for this tip
+        _, xs, zs = self.minimise(
+            xs, zs, self.feet[0], self.feet[1], centre, mid, xe, ze, 0.0, 0.0, 0.0, 100
+        )
         self.re = [xe, ze]
         self.ve = [0.0, 0.0]
         self.rs = [xs, zs]
@@ -355,6 +363,12 @@ class PaperController:
             UnreachablePoseError: the pose at this tick has no inverse kinematics.
             ControlError: the external force lifts the robot, or an input is not finite.
         """
+        if not math.isfinite(fx + fz + my + red_x + red_z + ved_x + ved_z + fdx + fdz + dt + t):
+            raise ControlError(
+                f"non-finite controller input at t = {t!r}: force ({fx!r}, {fz!r}, {my!r}), "
+                f"desired tip ({red_x!r}, {red_z!r}), desired velocity ({ved_x!r}, {ved_z!r}), "
+                f"desired force ({fdx!r}, {fdz!r}), dt = {dt!r}"
+            )
         p = self.params
         m = self.model
         out = self.out
@@ -407,19 +421,23 @@ class PaperController:
 
         # 3. desired ZMP and support region for this phase
         f0, f1 = feet[0], feet[1]
+        lean = 0.0
         if phase == PHASE_II:
             lo, hi = m.sole(feet[self._support])
             xzd = self._xzd_sole
+            lean = 1.0
         else:
             lo = min(f0, f1) - m.ankle_from_heel
             hi = max(f0, f1) - m.ankle_from_heel + m.foot_length
             if phase == PHASE_I:
                 s = ramp(p.zmp_ramp, (t - self._t0) / p.phase_i_time)
                 xzd = self._xzd0 + (self._xzd_sole - self._xzd0) * s
+                lean = s
             elif phase == PHASE_III:
                 tau3 = t - self._t0 - p.phase_i_time - p.single_support_time
                 s = ramp(p.zmp_ramp, tau3 / p.phase_iii_time)
                 xzd = self._xzd_sole + (self._xzd1 - self._xzd_sole) * s
+                lean = 1.0 - s
             else:
                 xzd = 0.5 * (lo + hi)
         rbs_x = 0.5 * (f0 + f1) if p.posture_x == "ankle_midpoint" else xzd
@@ -442,6 +460,7 @@ class PaperController:
         out.t = t
         out.phase = phase
         out.support_leg = self._support if phase != DOUBLE_SUPPORT else -1
+        out.lean = lean
         out.step_count = len(self.steps)
         out.re_x = re[0] + ax
         out.re_z = re[1]

@@ -56,6 +56,8 @@ class ControllerParams:
         judgement_margin: a step starts when U_m1 > U_m2 + margin (J).
         min_double_support: least time in double support between steps (s).
         step_directions: which assumed steps are evaluated.
+        lean_gain: scales the lateral pelvis shift of a step on robots with roll joints
+            (1.0 puts the centre of mass over the support ankle; ``control/whole_body.py``).
     """
 
     source: str
@@ -88,6 +90,7 @@ class ControllerParams:
     judgement_margin: float
     min_double_support: float
     step_directions: str
+    lean_gain: float = 1.0
 
     @property
     def phase_i_time(self) -> float:
@@ -172,6 +175,8 @@ def parse_params(root: Table, source: str) -> ControllerParams:
     margin = ju.number("margin_j", 0.0, nonnegative=True)
     min_ds = ju.number("min_double_support_s", 0.0, nonnegative=True)
     directions = ju.text("directions", "both", choices=DIRECTIONS)
+    le = root.table("lean", required=False)
+    lean_gain = le.number("gain", 1.0, nonnegative=True, hi=3.0)
     root.finish()
     return ControllerParams(
         source=source,
@@ -204,4 +209,5 @@ def parse_params(root: Table, source: str) -> ControllerParams:
         judgement_margin=margin,
         min_double_support=min_ds,
         step_directions=directions,
+        lean_gain=lean_gain,
     )

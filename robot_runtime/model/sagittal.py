@@ -27,7 +27,8 @@ LEG_NAMES = ("left leg", "right leg")
 @dataclass(frozen=True, slots=True)
 class SagittalModel:
     """Constants of the sagittal model (SI units).  Arm masses and inertias already include
-    ``arm_count``.  ``c_*`` are centre-of-mass fractions along each link from its proximal joint."""
+    ``arm_count``; ``m_tip`` is the bar with its sensor, a point mass at the arm tip.  ``c_*`` are
+    centre-of-mass fractions along each link from its proximal joint."""
 
     name: str
     g: float
@@ -58,6 +59,7 @@ class SagittalModel:
     m_fore: float
     c_fore: float
     i_fore: float
+    m_tip: float
     total_mass: float
     # Coefficients of the CoM x numerator sum(m_i x_i) on each point (see docs/paper.md, B2).
     k_shoulder: float
@@ -81,6 +83,7 @@ class SagittalModel:
         m_fore = n * d.forearm.mass_kg
         lt, ls = d.thigh.length_m, d.shank.length_m
         lu, lf = d.upper_arm.length_m, d.forearm.length_m
+        m_tip = float(getattr(d, "bar_mass_kg", 0.0))  # bar and F/T sensor, at the arm tip
         return cls(
             name=d.name,
             g=d.gravity_mps2,
@@ -111,6 +114,7 @@ class SagittalModel:
             m_fore=m_fore,
             c_fore=c_fore,
             i_fore=n * d.forearm.inertia_kgm2[1],
+            m_tip=m_tip,
             total_mass=d.total_mass_kg,
             k_shoulder=d.trunk.mass_kg
             + 2.0 * d.thigh.mass_kg * (1.0 - c_thigh)
@@ -118,7 +122,7 @@ class SagittalModel:
             k_knee=d.thigh.mass_kg * c_thigh + d.shank.mass_kg * (1.0 - c_shank),
             k_ankle=d.shank.mass_kg * c_shank + d.foot.mass_kg,
             k_elbow=m_upper * c_upper + m_fore * (1.0 - c_fore),
-            k_tip=m_fore * c_fore,
+            k_tip=m_fore * c_fore + m_tip,
             leg_reach=(abs(lt - ls), lt + ls),
             arm_reach=(abs(lu - lf), lu + lf),
             w_max=lu * lf,
@@ -181,7 +185,7 @@ class Pose:
         return (th0, sh0 - th0, -sh0, th1, sh1 - th1, -sh1, ua, fa - ua)
 
 
-def _knee(
+def middle_joint(
     lb: float,
     lp: float,
     bx: float,
@@ -253,9 +257,9 @@ def evaluate(
     hz = zs - m.shoulder_from_hip
     lt = m.l_thigh
     ls = m.l_shank
-    k0x, k0z = _knee(ls, lt, a0x, a0z, hx, hz, -1.0, LEG_NAMES[0], m.leg_reach)
-    k1x, k1z = _knee(ls, lt, a1x, a1z, hx, hz, -1.0, LEG_NAMES[1], m.leg_reach)
-    ex, ez = _knee(m.l_upper, m.l_fore, xs, zs, xe, ze, -1.0, "arm", m.arm_reach)
+    k0x, k0z = middle_joint(ls, lt, a0x, a0z, hx, hz, -1.0, LEG_NAMES[0], m.leg_reach)
+    k1x, k1z = middle_joint(ls, lt, a1x, a1z, hx, hz, -1.0, LEG_NAMES[1], m.leg_reach)
+    ex, ez = middle_joint(m.l_upper, m.l_fore, xs, zs, xe, ze, -1.0, "arm", m.arm_reach)
 
     numer = (
         m.k_shoulder * xs
@@ -265,6 +269,8 @@ def evaluate(
         + m.k_elbow * ex
         + m.k_tip * xe
     )
+    if not math.isfinite(fx + fz + my + ground_z):
+        raise ControlError(f"non-finite external force ({fx!r}, {fz!r}, {my!r}) on the arm tip")
     load = m.g * m.total_mass - fz
     if load <= 1e-9 * m.g * m.total_mass:
         raise ControlError(
@@ -328,4 +334,6 @@ def com(m: SagittalModel, p: Pose) -> tuple[float, float]:
         sz += m.m_foot * (az + m.foot_com_dz)
     sx += m.m_upper * (xs + m.c_upper * (p.ex - xs)) + m.m_fore * (p.ex + m.c_fore * (p.tx - p.ex))
     sz += m.m_upper * (zs + m.c_upper * (p.ez - zs)) + m.m_fore * (p.ez + m.c_fore * (p.tz - p.ez))
+    sx += m.m_tip * p.tx
+    sz += m.m_tip * p.tz
     return sx / tot, sz / tot

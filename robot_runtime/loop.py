@@ -1,0 +1,334 @@
+"""Closed loop of the paper's controller on a body: read, estimate, control, limit, write.
+
+One tick at the control rate::
+
+    obs = body.read()                     # joints, bar wrench (sensor frame)
+    f   = estimator.bar_force(obs)        # world-frame force and moment on the arm tip
+    out = controller.update(t, dt, f...)  # sagittal controller (paper, Eqs. 1-8)
+    q   = whole_body.targets(out)         # 14 joint goals, lateral lean
+    sent = body.write(q, dt)              # through the safety stage
+    plant.advance(dt)                     # sim: physics substeps; hardware: nothing
+
+Time comes from the caller's clock: lockstep (simulated time only, bit-reproducible) or real
+time (paced to wall-clock deadlines, with jitter and overruns recorded).  Every fault is caught
+here, in one place, and ends in a defined safe state: a controller error or a fall turns torque
+off; a device error latches the e-stop (torque off).  The reason is kept for the summary.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robot_runtime.body import Body, Observation
+from robot_runtime.control.paper import PaperController, StepRecord
+from robot_runtime.control.params import ControllerParams
+from robot_runtime.control.whole_body import WholeBodyMap
+from robot_runtime.description import RobotDescription
+from robot_runtime.errors import ControlError, HalError
+from robot_runtime.model.sagittal import SagittalModel
+
+FloatArray = NDArray[np.float64]
+
+SUPPORT_CODES = {"none": 0, "left": 1, "right": 2, "both": 3}
+
+
+@dataclass(slots=True)
+class TruthSample:
+    """What only a simulator knows, per tick (NaN on hardware).
+
+    Attributes:
+        cop_x, cop_y: centre of pressure of the foot contacts (m, world).
+        normal_force_n: total normal force of the foot contacts (N).
+        cop_margin_m: signed distance of the CoP to the edge of the support polygon (m,
+            positive inside; NaN with no contact).
+        support: 0 none, 1 left, 2 right, 3 both soles in contact.
+        trunk_tilt_deg: angle between the trunk's axis and the vertical.
+        bar_internal_n: shear between the two hands through the bar (N).
+        push_n: force the operator model applies to the bar (N, world).
+        tip_x, tip_z: bar centre position (m, world).
+        fell: why the robot is considered fallen, or ``None``.
+    """
+
+    cop_x: float = math.nan
+    cop_y: float = math.nan
+    normal_force_n: float = math.nan
+    cop_margin_m: float = math.nan
+    support: int = 0
+    trunk_tilt_deg: float = math.nan
+    bar_internal_n: float = math.nan
+    push_n: FloatArray = field(default_factory=lambda: np.full(3, math.nan))
+    tip_x: float = math.nan
+    tip_z: float = math.nan
+    fell: str | None = None
+
+
+class Plant(Protocol):
+    """Where time passes: the simulator steps physics, hardware just lets time go by."""
+
+    @property
+    def time_s(self) -> float:
+        """Current time of the plant (s)."""
+        ...
+
+    def advance(self, dt: float) -> None:
+        """Let ``dt`` seconds pass (sim: physics substeps, operator forces applied)."""
+        ...
+
+    def truth(self, out: TruthSample) -> None:
+        """Fill what only a simulator measures (leave NaN otherwise)."""
+        ...
+
+
+@dataclass(frozen=True, slots=True)
+class SensorMount:
+    """Where the bar's F/T sensor sits: rigidly on the forearm of one arm.
+
+    The sensor frame is the forearm frame turned by ``site_pitch_rad`` about y, so in world
+    coordinates (trunk upright) it is turned by the arm's shoulder + elbow angles plus that
+    offset.  ``sign`` is +1 when the sensor reports the force the operator applies to the robot,
+    -1 when it reports the reaction.
+    """
+
+    shoulder_index: int
+    elbow_index: int
+    site_pitch_rad: float = 0.0
+    sign: float = 1.0
+
+
+class BarForceEstimator:
+    """World-frame force (x, z) and moment (about y) the operator applies to the arm tip.
+
+    The tare is taken in the world frame (:meth:`tare`), so the weight of whatever hangs on the
+    sensor cancels whatever the arm's pitch, which a sensor-frame bias would not do.
+    """
+
+    def __init__(self, mount: SensorMount) -> None:
+        self.mount = mount
+        self._f0 = np.zeros(3)
+        self._t0 = np.zeros(3)
+        self._acc_f = np.zeros(3)
+        self._acc_t = np.zeros(3)
+        self._n = 0
+
+    def _world(self, obs: Observation) -> tuple[float, float, float, float, float, float]:
+        q = obs.joints.position_rad
+        th = q[self.mount.shoulder_index] + q[self.mount.elbow_index] + self.mount.site_pitch_rad
+        c, s = math.cos(th), math.sin(th)
+        f = obs.wrench_raw.force_n
+        tq = obs.wrench_raw.torque_nm
+        # R_y(th) applied to sensor-frame vectors
+        return (
+            c * f[0] + s * f[2],
+            f[1],
+            -s * f[0] + c * f[2],
+            c * tq[0] + s * tq[2],
+            tq[1],
+            -s * tq[0] + c * tq[2],
+        )
+
+    def add_tare_sample(self, obs: Observation) -> None:
+        """Accumulate one unloaded sample for :meth:`tare`."""
+        fx, fy, fz, tx, ty, tz = self._world(obs)
+        self._acc_f += (fx, fy, fz)
+        self._acc_t += (tx, ty, tz)
+        self._n += 1
+
+    def tare(self) -> tuple[FloatArray, FloatArray]:
+        """Set the world-frame bias to the mean of the accumulated samples; returns it.
+
+        Raises:
+            ControlError: no sample, or the samples were not finite.
+        """
+        if self._n == 0:
+            raise ControlError("F/T tare: no sample was taken")
+        f0 = self._acc_f / self._n
+        t0 = self._acc_t / self._n
+        if not (np.all(np.isfinite(f0)) and np.all(np.isfinite(t0))):
+            raise ControlError("F/T tare: the sensor returned non-finite values")
+        self._f0[:] = f0
+        self._t0[:] = t0
+        return f0.copy(), t0.copy()
+
+    def bar_force(self, obs: Observation) -> tuple[float, float, float]:
+        """(f_x, f_z, n_y) on the robot (N, N, N·m), world frame; NaN if the sensor is silent."""
+        fx, _, fz, _, ty, _ = self._world(obs)
+        sg = self.mount.sign
+        return (sg * (fx - self._f0[0]), sg * (fz - self._f0[2]), sg * (ty - self._t0[1]))
+
+
+@dataclass(slots=True)
+class LoopResult:
+    """A closed-loop run: per-tick trace (``ticks x len(columns)``), steps, how it ended."""
+
+    columns: tuple[str, ...]
+    trace: FloatArray
+    steps: list[StepRecord]
+    fault: str | None
+    fell: str | None
+    fall_time_s: float | None
+    wall_s: float
+    overruns: int
+    events: list[tuple[float, str, str]]
+
+    def column(self, name: str) -> FloatArray:
+        """One trace column by name."""
+        col: FloatArray = self.trace[:, self.columns.index(name)]
+        return col
+
+
+def trace_columns(joint_names: tuple[str, ...]) -> tuple[str, ...]:
+    """Columns of a closed-loop trace (units in ``docs/outputs.md``)."""
+    base = (
+        "t", "phase", "step_count", "support_leg", "lean",
+        "re_x", "re_z", "rs_x", "rs_z", "rw_x", "rw_z", "foot0_x", "foot1_x",
+        "zmp_static_x", "zmp_desired_x", "region_lo_x", "region_hi_x", "margin_static",
+        "w_norm", "u_a", "u_z", "u_b", "u_m1", "u_m2_forward", "u_m2_backward",
+        "f_x", "f_z", "m_y",
+        "ft_raw_fx", "ft_raw_fy", "ft_raw_fz", "ft_raw_tx", "ft_raw_ty", "ft_raw_tz",
+        "ft_fx", "ft_fy", "ft_fz", "ft_tx", "ft_ty", "ft_tz",
+        "push_x", "push_y", "push_z", "tip_true_x", "tip_true_z",
+        "cop_x", "cop_y", "normal_force_n", "cop_margin", "support", "trunk_tilt_deg",
+        "bar_internal_n", "tick_us", "period_us",
+    )  # fmt: skip
+    per_joint = tuple(
+        f"{kind}_{name}" for kind in ("q_req", "q_sent", "q_meas", "temp") for name in joint_names
+    )
+    return base + per_joint
+
+
+def run_closed_loop(
+    description: RobotDescription,
+    params: ControllerParams,
+    body: Body,
+    plant: Plant,
+    mount: SensorMount,
+    duration_s: float,
+    control_dt_s: float,
+    controller: PaperController | None = None,
+    tare_samples: int = 20,
+    realtime: bool = False,
+    progress: Callable[[float], None] | None = None,
+) -> LoopResult:
+    """Bring the body up (configure, tare unloaded, enable), run the loop, end in a safe state.
+
+    Args:
+        description: the robot.
+        params: controller parameters.
+        body: the body (its devices UNCONFIGURED).
+        plant: where time passes.
+        mount: where the F/T sensor sits.
+        duration_s: how long to control (s), after tare.
+        control_dt_s: control period (s).
+        controller: a controller built for the robot's present pose (default: a new one).
+        tare_samples: unloaded samples for the F/T tare, one per control period.
+        realtime: pace ticks to wall-clock deadlines (else lockstep: as fast as possible).
+        progress: called with the fraction done about every 5 %.
+    """
+    model = SagittalModel.from_description(description)
+    ctrl = controller or PaperController(model, params)
+    wb = WholeBodyMap(description, model, params.lean_gain)
+    est = BarForceEstimator(mount)
+    n_j = len(description.joints)
+    cols = trace_columns(description.joint_names)
+    n = round(duration_s / control_dt_s)
+    trace = np.full((n, len(cols)), math.nan)
+    q_req = np.zeros(n_j)
+    truth = TruthSample()
+    fault: str | None = None
+    fell: str | None = None
+    fall_t: float | None = None
+    overruns = 0
+    dt = control_dt_s
+
+    t_start = plant.time_s
+    body.configure(t_start)
+    for _ in range(tare_samples):
+        est.add_tare_sample(body.read(plant.time_s))
+        plant.advance(dt)
+    est.tare()
+    t0 = plant.time_s
+    body.enable(t0)
+    # Eq. 1 holds the tip where it starts (no task here); Eq. 2 ignores it
+    red_x, red_z = ctrl.re[0] + ctrl.anchor_x, ctrl.re[1]
+    every = max(1, n // 20)
+    wall0 = time.perf_counter()
+    deadline = wall0
+    last_wall = wall0
+    k = 0
+    perf = time.perf_counter_ns
+    for k in range(n):
+        t = plant.time_s - t0
+        tick0 = perf()
+        try:
+            obs = body.read(t)
+            fx, fz, my = est.bar_force(obs)
+            if not (math.isfinite(fx) and math.isfinite(fz) and math.isfinite(my)):
+                raise ControlError("the F/T sensor gave no reading (the bar force is unknown)")
+            out = ctrl.update(t, dt, fx, fz, my, red_x, red_z, 0.0, 0.0, 0.0, 0.0)
+            wb.targets(out, q_req)
+            sent = body.write(q_req, dt)
+        except ControlError as exc:
+            fault = f"t = {t:.3f} s: controller: {exc}"
+            body.disable(t, f"controller fault: {exc}")
+            break
+        except HalError as exc:
+            fault = f"t = {t:.3f} s: {exc}"
+            body.estop(t, f"device fault: {exc}")
+            break
+        tick_us = (perf() - tick0) * 1e-3
+        plant.truth(truth)
+        row = trace[k]
+        row[:53] = (
+            t, out.phase, out.step_count, out.support_leg, out.lean,
+            out.re_x, out.re_z, out.rs_x, out.rs_z, out.rw_x, out.rw_z,
+            out.feet_x[0], out.feet_x[1], out.xz, out.xzd, out.region_lo, out.region_hi,
+            out.margin, out.w_norm, out.u_a, out.u_z, out.u_b, out.u_m1, out.u_m2_forward,
+            out.u_m2_backward, fx, fz, my,
+            *obs.wrench_raw.force_n, *obs.wrench_raw.torque_nm,
+            *obs.wrench.force_n, *obs.wrench.torque_nm,
+            *truth.push_n, truth.tip_x, truth.tip_z,
+            truth.cop_x, truth.cop_y, truth.normal_force_n, truth.cop_margin_m, truth.support,
+            truth.trunk_tilt_deg, truth.bar_internal_n,
+        )  # fmt: skip
+        row[53] = tick_us
+        j0 = 55
+        row[j0 : j0 + n_j] = q_req
+        row[j0 + n_j : j0 + 2 * n_j] = sent
+        row[j0 + 2 * n_j : j0 + 3 * n_j] = obs.joints.position_rad
+        row[j0 + 3 * n_j : j0 + 4 * n_j] = obs.joints.temperature_c
+        if truth.fell is not None:
+            fell = truth.fell
+            fall_t = t
+            body.disable(t, f"fall: {truth.fell}")
+            k += 1
+            break
+        plant.advance(dt)
+        if realtime:
+            deadline += dt
+            now = time.perf_counter()
+            if now < deadline:
+                time.sleep(deadline - now)
+            else:
+                overruns += 1
+                deadline = now
+        wall_now = time.perf_counter()
+        row[54] = (wall_now - last_wall) * 1e6
+        last_wall = wall_now
+        if progress is not None and k % every == 0:
+            progress(k / n)
+    else:
+        k = n
+    wall = time.perf_counter() - wall0
+    if fault is None and fell is None:
+        body.disable(plant.time_s - t0, "end of run")
+    events = [(e.t, e.event, e.reason) for e in body.events]
+    return LoopResult(
+        cols, trace[:k], list(ctrl.steps), fault, fell, fall_t, wall, overruns, events
+    )
