@@ -45,14 +45,14 @@ def dynamic_zmp(result: RunResult) -> FloatArray:
     )
 
 
-def _stats(values: FloatArray) -> dict[str, float | None]:
+def min_mean(values: FloatArray) -> dict[str, float | None]:
     v = values[np.isfinite(values)]
     if v.size == 0:
         return {"min": None, "mean": None}
     return {"min": float(v.min()), "mean": float(v.mean())}
 
 
-def _slope(t: FloatArray, x: FloatArray) -> float | None:
+def least_squares_slope(t: FloatArray, x: FloatArray) -> float | None:
     """Least-squares slope of x(t): the mean velocity of a staircase-like motion (m/s)."""
     ok = np.isfinite(x)
     if ok.sum() < 2:
@@ -112,15 +112,18 @@ def summarise(result: RunResult, zmp_dyn: FloatArray | None = None) -> dict[str,
             for s in result.steps
         ],
         "step_count": len(result.steps),
-        "mean_tip_velocity_mps": _slope(t, result.column("re_x")),
-        "mean_shoulder_velocity_mps": _slope(t, result.column("rs_x")),
+        "mean_tip_velocity_mps": least_squares_slope(t, result.column("re_x")),
+        "mean_shoulder_velocity_mps": least_squares_slope(t, result.column("rs_x")),
         "tip_error_max_m": float(finite_err.max()) if finite_err.size else None,
         "tip_error_max_after_3s_m": float(late_err.max()) if late_err.size else None,
-        "manipulability_norm": {"double_support": _stats(w[ds]), "step": _stats(w[~ds])},
-        "stability_margin_m": {"double_support": _stats(margin[ds]), "step": _stats(margin[~ds])},
+        "manipulability_norm": {"double_support": min_mean(w[ds]), "step": min_mean(w[~ds])},
+        "stability_margin_m": {
+            "double_support": min_mean(margin[ds]),
+            "step": min_mean(margin[~ds]),
+        },
         "stability_margin_dynamic_m": {
-            "double_support": _stats(margin_dyn[ds]),
-            "step": _stats(margin_dyn[~ds]),
+            "double_support": min_mean(margin_dyn[ds]),
+            "step": min_mean(margin_dyn[~ds]),
         },
         "zmp_static_inside_fraction": inside_static,
         "zmp_dynamic_inside_fraction": inside_dyn,

@@ -11,10 +11,16 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from robot_runtime import __version__
 from robot_runtime.config import available
 from robot_runtime.errors import ConfigError, RobotRuntimeError
+
+if TYPE_CHECKING:
+    from robot_runtime.control.params import ControllerParams
+    from robot_runtime.description import RobotDescription
+    from robot_runtime.scenario import Scenario
 
 EXIT_OK = 0
 EXIT_FAULT = 1
@@ -28,6 +34,16 @@ def _duration(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not math.isfinite(value) or value <= 0.0:
         raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
     return value
 
 
@@ -65,6 +81,14 @@ def _parser() -> argparse.ArgumentParser:
         help="trace file format (default: npz)",
     )
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    sim.add_argument(
+        "--seed", type=_seed, help="seed of every random draw (default: the scenario's)"
+    )
+    sim.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace the loop to wall-clock time (physics sim scenarios)",
+    )
     sim.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
     sub.add_parser("configs", help="list the robots, controllers and scenarios found")
@@ -86,6 +110,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     law = args.arm_law or scenario.arm_law
     if law:
         params = params.with_overrides(arm_law=law)
+    if args.seed is not None:
+        scenario = scenario.with_seed(args.seed)
     out: Path = args.out or Path("results") / scenario.name
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -93,6 +119,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         raise ConfigError(
             str(out), "", None, f"cannot create the output folder: {exc.strerror}"
         ) from exc
+    if scenario.backend == "mujoco":
+        return _run_session(args, scenario, description, params, out)
 
     show = not args.quiet and sys.stderr.isatty()
 
@@ -116,6 +144,70 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if result.fault is not None or summary["fell"]:
         return EXIT_FAULT
     return EXIT_OK
+
+
+def _run_session(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    description: RobotDescription,
+    params: ControllerParams,
+    out: Path,
+) -> int:
+    """A scenario on the physics sim: the 14-DOF robot behind the HAL, closed loop."""
+    from robot_runtime import report, session
+    from robot_runtime.config import Table
+    from robot_runtime.control.paper import PaperController
+    from robot_runtime.loop import run_closed_loop
+    from robot_runtime.model.sagittal import SagittalModel
+    from robot_runtime.registry import body_backend
+    from sim_backend.backend import SimOptions
+    from sim_backend.operator import parse_operator
+
+    table = scenario.operator or Table({}, scenario.source, "operator")
+    operator = parse_operator(table, seed=scenario.seed, envelope_n=params.push_envelope_n)
+    model = SagittalModel.from_description(description)
+    controller = PaperController(model, params)
+    dt = scenario.control_dt_s
+    make = body_backend("sim")
+    robot = make(
+        description,
+        controller,
+        operator,
+        dt,
+        SimOptions(physics_dt_s=scenario.physics_dt_s, seed=scenario.seed),
+    )
+    show = not args.quiet and sys.stderr.isatty()
+
+    def progress(fraction: float) -> None:
+        print(f"\r  running {scenario.name}: {fraction:4.0%}", end="", file=sys.stderr, flush=True)
+
+    result = run_closed_loop(
+        description,
+        params,
+        robot.body,
+        robot.plant,
+        robot.mount,
+        scenario.duration_s,
+        dt,
+        controller=controller,
+        realtime=args.realtime or scenario.clock == "realtime",
+        progress=progress if show else None,
+    )
+    if show:
+        print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
+    summary = session.summarise_session(result, params, description.name, scenario.name, dt)
+    written = [
+        report.write_summary(out, summary),
+        session.write_session_trace(out, result, args.trace_format),
+    ]
+    if not args.no_plots and len(result.trace) > 2:
+        written += report.write_session_plots(
+            out, result, f"{description.name} / {scenario.name} (seed {scenario.seed})"
+        )
+    if not args.quiet:
+        print(session.text_summary(summary))
+        print(f"  results in {out}/: " + ", ".join(p.name for p in written))
+    return EXIT_FAULT if summary["status"] != "ok" else EXIT_OK
 
 
 def _cmd_configs(args: argparse.Namespace) -> int:

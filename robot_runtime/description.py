@@ -15,10 +15,17 @@ Conventions (see ``docs/robots.md``):
 * Masses of arm links are per arm; the sagittal model multiplies them by ``arm_count``.
 * The foot is a flat sole; the ankle axis sits ``ankle_from_heel_m`` from the heel and
   ``ankle_height_m`` above the sole.
+* Geometry for a simulator: limbs are capsules of ``radius_m`` (default 0.08 of the length), the
+  trunk a box ``depth_m`` (x) by ``width_m`` (y) by ``length_m`` (z) from the hip axis upward
+  (defaults 0.3 and 0.5 of its length), the foot a box of its sole size.
+* Optional tables: ``[bar]`` (the bar held by both hands, with the force/torque sensor at its
+  centre) and ``[servo]`` (the servo model of every joint: torque, speed, position-servo
+  stiffness, and a thermal model).  Both are data only; ``sim_backend`` turns them into physics.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,13 +47,21 @@ SIDES = ("left", "right")
 @dataclass(frozen=True, slots=True)
 class Link:
     """One rigid link: length (m), mass (kg), CoM distance from the proximal joint (m), inertia
-    about the CoM ``(Ixx, Iyy, Izz)`` (kg·m²)."""
+    about the CoM ``(Ixx, Iyy, Izz)`` (kg·m²), and its shape for a simulator (m).
+
+    Limbs are capsules of ``radius_m`` (their ``width_m`` and ``depth_m`` are ``2 * radius_m``);
+    the trunk is a box ``depth_m`` (x) by ``width_m`` (y) by ``length_m`` (z), whose ``radius_m``
+    is half its smaller side.
+    """
 
     name: str
     length_m: float
     mass_kg: float
     com_m: float
     inertia_kgm2: tuple[float, float, float]
+    radius_m: float
+    width_m: float
+    depth_m: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,7 +81,9 @@ class Foot:
 @dataclass(frozen=True, slots=True)
 class Joint:
     """A revolute joint: name, role, side (``left``/``right``), unit axis in the parent frame,
-    position limits (rad)."""
+    position limits (rad), the id of its servo on the bus (``None``: not given), its speed limit
+    (rad/s, used by the safety stage) and its torque limit (N·m; a simulator also clamps it to
+    the servo's stall torque)."""
 
     name: str
     role: str
@@ -74,11 +91,68 @@ class Joint:
     axis: tuple[float, float, float]
     lower_rad: float
     upper_rad: float
+    servo_id: int | None = None
+    max_velocity_radps: float = 6.0
+    max_torque_nm: float = 1000.0
+
+
+@dataclass(frozen=True, slots=True)
+class Bar:
+    """The bar held by both hands, with the force/torque sensor at its centre.
+
+    The bar spans the two arm tips along y, so ``length_m`` equals twice the shoulder half-width
+    (checked on loading).  It is a capsule of ``radius_m``; ``mass_kg`` is the bar with its hand
+    clamps; the sensor (with the operator's handle) is a cube of ``sensor_size_m`` and
+    ``sensor_mass_kg`` at the bar centre.
+    """
+
+    length_m: float
+    radius_m: float
+    mass_kg: float
+    sensor_mass_kg: float
+    sensor_size_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class ServoModel:
+    """The servo fitted to every joint: data only (a simulator or a thermal estimate uses it).
+
+    Attributes:
+        model: the servo's model name, e.g. ``"XL430-W250"``.
+        stall_torque_nm: output torque at stall at ``nominal_voltage_v`` (N·m).
+        no_load_speed_radps: output speed with no load at ``nominal_voltage_v`` (rad/s).
+        kp_nm_per_rad: stiffness of the servo's position loop at the output (N·m/rad).
+        damping_nms_per_rad: viscous damping at the output, e.g. the motor's back-EMF
+            (N·m·s/rad).
+        armature_kgm2: rotor inertia reflected to the output (kg·m²).
+        thermal_resistance_c_per_w: winding-to-ambient thermal resistance (°C/W); NaN if not
+            modelled (as every thermal number below).
+        thermal_time_constant_s: time constant of the winding temperature (s).
+        winding_resistance_ohm: motor winding resistance (Ω).
+        torque_constant_nm_per_a: output torque per motor current (N·m/A).
+        nominal_voltage_v: supply voltage the torque and speed figures are given at (V).
+    """
+
+    model: str
+    stall_torque_nm: float
+    no_load_speed_radps: float
+    kp_nm_per_rad: float
+    damping_nms_per_rad: float
+    armature_kgm2: float
+    thermal_resistance_c_per_w: float
+    thermal_time_constant_s: float
+    winding_resistance_ohm: float
+    torque_constant_nm_per_a: float
+    nominal_voltage_v: float
 
 
 @dataclass(frozen=True, slots=True)
 class RobotDescription:
-    """A whole robot as described in its TOML file."""
+    """A whole robot as described in its TOML file.
+
+    ``height_m`` is ``robot.height_m`` when given (checked against :attr:`kinematic_height_m`),
+    else the kinematic height; ``bar`` and ``servo`` are ``None`` when their tables are absent.
+    """
 
     name: str
     source: str
@@ -94,6 +168,9 @@ class RobotDescription:
     hip_half_width_m: float
     shoulder_half_width_m: float
     joints: tuple[Joint, ...]
+    height_m: float
+    bar: Bar | None = None
+    servo: ServoModel | None = None
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -101,11 +178,23 @@ class RobotDescription:
         return tuple(j.name for j in self.joints)
 
     @property
+    def kinematic_height_m(self) -> float:
+        """Height (m) of the top of the trunk over the sole, legs and trunk straight."""
+        return _kinematic_height(self.foot, self.shank, self.thigh, self.trunk)
+
+    @property
+    def bar_mass_kg(self) -> float:
+        """Mass (kg) of the bar with its sensor; 0 without a bar."""
+        if self.bar is None:
+            return 0.0
+        return self.bar.mass_kg + self.bar.sensor_mass_kg
+
+    @property
     def total_mass_kg(self) -> float:
-        """Whole-body mass (kg): trunk, two legs with feet, ``arm_count`` arms."""
+        """Whole-body mass (kg): trunk, two legs with feet, ``arm_count`` arms, bar and sensor."""
         legs = 2.0 * (self.thigh.mass_kg + self.shank.mass_kg + self.foot.mass_kg)
         arms = self.arm_count * (self.upper_arm.mass_kg + self.forearm.mass_kg)
-        return self.trunk.mass_kg + legs + arms
+        return self.trunk.mass_kg + legs + arms + self.bar_mass_kg
 
     def joint(self, role: str, side: str) -> Joint:
         """The joint with this role on this side.
@@ -119,13 +208,79 @@ class RobotDescription:
         raise KeyError(f"{self.name} has no {side} {role} joint")
 
 
+#: Default shape of a link as fractions of its length (see the module docstring).
+RADIUS_OF_LENGTH = 0.08
+TRUNK_WIDTH_OF_LENGTH = 0.5
+TRUNK_DEPTH_OF_LENGTH = 0.3
+#: Default bar radius as a fraction of its length (the sensor's size defaults to the diameter).
+BAR_RADIUS_OF_LENGTH = 0.06
+#: How far the bar's length may differ from the distance between the arm tips (m).
+BAR_SPAN_TOLERANCE_M = 1e-3
+#: How far ``robot.height_m`` may differ from the kinematic height (fraction).
+HEIGHT_TOLERANCE = 0.05
+
+
 def _link(table: Table, name: str) -> Link:
     t = table.table(name)
     length = t.number("length_m", positive=True)
     mass = t.number("mass_kg", nonnegative=True)
     com = t.number("com_m", length / 2.0, lo=0.0, hi=length)
     inertia = t.vector("inertia_kgm2", 3, nonnegative=True)
-    return Link(name, length, mass, com, (inertia[0], inertia[1], inertia[2]))
+    if name == "trunk":
+        width = t.number("width_m", TRUNK_WIDTH_OF_LENGTH * length, positive=True)
+        depth = t.number("depth_m", TRUNK_DEPTH_OF_LENGTH * length, positive=True)
+        radius = 0.5 * min(width, depth)
+    else:
+        radius = t.number("radius_m", RADIUS_OF_LENGTH * length, positive=True)
+        width = depth = 2.0 * radius
+    return Link(name, length, mass, com, (inertia[0], inertia[1], inertia[2]), radius, width, depth)
+
+
+def _bar(root: Table, shoulder_half_width: float) -> Bar | None:
+    if not root.has("bar"):
+        return None
+    t = root.table("bar")
+    length = t.number("length_m", positive=True)
+    span = 2.0 * shoulder_half_width
+    if abs(length - span) > BAR_SPAN_TOLERANCE_M:
+        raise t.error(
+            "length_m",
+            length,
+            f"must equal 2 * body.shoulder_half_width_m = {span:.4f} m (within "
+            f"{BAR_SPAN_TOLERANCE_M * 1e3:.0f} mm): the bar spans the two arm tips",
+        )
+    radius = t.number("radius_m", BAR_RADIUS_OF_LENGTH * length, positive=True)
+    return Bar(
+        length_m=length,
+        radius_m=radius,
+        mass_kg=t.number("mass_kg", nonnegative=True),
+        sensor_mass_kg=t.number("sensor_mass_kg", 0.0, nonnegative=True),
+        sensor_size_m=t.number("sensor_size_m", 2.0 * radius, positive=True),
+    )
+
+
+def _optional(t: Table, name: str) -> float:
+    """A positive number, or NaN when the key is absent (not modelled)."""
+    return t.number(name, positive=True) if t.has(name) else math.nan
+
+
+def _servo(root: Table) -> ServoModel | None:
+    if not root.has("servo"):
+        return None
+    t = root.table("servo")
+    return ServoModel(
+        model=t.text("model"),
+        stall_torque_nm=t.number("stall_torque_nm", positive=True),
+        no_load_speed_radps=t.number("no_load_speed_radps", positive=True),
+        kp_nm_per_rad=t.number("kp_nm_per_rad", positive=True),
+        damping_nms_per_rad=t.number("damping_nms_per_rad", 0.0, nonnegative=True),
+        armature_kgm2=t.number("armature_kgm2", 0.0, nonnegative=True),
+        thermal_resistance_c_per_w=_optional(t, "thermal_resistance_c_per_w"),
+        thermal_time_constant_s=_optional(t, "thermal_time_constant_s"),
+        winding_resistance_ohm=_optional(t, "winding_resistance_ohm"),
+        torque_constant_nm_per_a=_optional(t, "torque_constant_nm_per_a"),
+        nominal_voltage_v=_optional(t, "nominal_voltage_v"),
+    )
 
 
 def load_description(name_or_path: str) -> RobotDescription:
@@ -148,6 +303,7 @@ def parse_description(root: Table, path: Path) -> RobotDescription:
     robot.text("summary", "")
     gravity = robot.number("gravity_mps2", 9.81, positive=True)
     arm_count = robot.integer("arm_count", 2, lo=1)
+    height = robot.number("height_m", positive=True) if robot.has("height_m") else math.nan
     links = root.table("links")
     trunk = _link(links, "trunk")
     thigh = _link(links, "thigh")
@@ -175,11 +331,20 @@ def parse_description(root: Table, path: Path) -> RobotDescription:
 
     joints: list[Joint] = []
     seen: set[str] = set()
+    servo_ids: dict[int, str] = {}
     for jt in root.tables("joints"):
         jname = jt.text("name")
         if jname in seen:
             raise jt.error("name", jname, "duplicate joint name")
         seen.add(jname)
+        servo_id: int | None = None
+        if jt.has("servo_id"):
+            servo_id = jt.integer("servo_id", lo=0)
+            if servo_id in servo_ids:
+                raise jt.error(
+                    "servo_id", servo_id, f"duplicate servo id (joint {servo_ids[servo_id]})"
+                )
+            servo_ids[servo_id] = jname
         role = jt.text("role", choices=JOINT_ROLES)
         side = jt.text("side", choices=SIDES)
         axis = _triple(jt.vector("axis", 3, (0.0, 1.0, 0.0)))
@@ -190,11 +355,27 @@ def parse_description(root: Table, path: Path) -> RobotDescription:
         upper = jt.number("upper_rad")
         if not lower < upper:
             raise jt.error("upper_rad", upper, f"must be greater than lower_rad ({lower})")
-        joints.append(Joint(jname, role, side, axis, lower, upper))
+        max_velocity = jt.number("max_velocity_radps", 6.0, positive=True)
+        max_torque = jt.number("max_torque_nm", 1000.0, positive=True)
+        joints.append(
+            Joint(jname, role, side, axis, lower, upper, servo_id, max_velocity, max_torque)
+        )
     for role in ("hip_pitch", "knee", "ankle_pitch", "shoulder_pitch", "elbow"):
         for side in SIDES:
             if not any(j.role == role and j.side == side for j in joints):
                 raise root.error("joints", None, f"no {side} {role} joint is listed")
+    bar = _bar(root, shoulder_half_width)
+    servo = _servo(root)
+    kinematic_height = _kinematic_height(foot, shank, thigh, trunk)
+    if math.isnan(height):
+        height = kinematic_height
+    elif abs(height - kinematic_height) > HEIGHT_TOLERANCE * kinematic_height:
+        raise robot.error(
+            "height_m",
+            height,
+            f"differs by more than {HEIGHT_TOLERANCE:.0%} from the kinematic height "
+            f"{kinematic_height:.4f} m (foot.ankle_height_m + shank, thigh and trunk lengths)",
+        )
     root.finish()
     return RobotDescription(
         name=name,
@@ -211,7 +392,14 @@ def parse_description(root: Table, path: Path) -> RobotDescription:
         hip_half_width_m=hip_half_width,
         shoulder_half_width_m=shoulder_half_width,
         joints=tuple(joints),
+        height_m=height,
+        bar=bar,
+        servo=servo,
     )
+
+
+def _kinematic_height(foot: Foot, shank: Link, thigh: Link, trunk: Link) -> float:
+    return foot.ankle_height_m + shank.length_m + thigh.length_m + trunk.length_m
 
 
 def _pair(v: tuple[float, ...]) -> tuple[float, float]:

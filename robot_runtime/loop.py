@@ -216,7 +216,8 @@ def run_closed_loop(
     realtime: bool = False,
     progress: Callable[[float], None] | None = None,
 ) -> LoopResult:
-    """Bring the body up (configure, tare unloaded, enable), run the loop, end in a safe state.
+    """Bring the body up (configure, enable holding the present pose, tare the F/T sensor
+    unloaded), run the loop for ``duration_s``, end in a safe state (torque off).
 
     Args:
         description: the robot.
@@ -237,6 +238,7 @@ def run_closed_loop(
     est = BarForceEstimator(mount)
     n_j = len(description.joints)
     cols = trace_columns(description.joint_names)
+    i_tick = cols.index("tick_us")
     n = round(duration_s / control_dt_s)
     trace = np.full((n, len(cols)), math.nan)
     q_req = np.zeros(n_j)
@@ -249,12 +251,14 @@ def run_closed_loop(
 
     t_start = plant.time_s
     body.configure(t_start)
+    body.enable(t_start)
+    # tare with the bar unloaded while the servos hold the standing pose
     for _ in range(tare_samples):
         est.add_tare_sample(body.read(plant.time_s))
+        body.write(body.safety.last_sent, dt)
         plant.advance(dt)
     est.tare()
     t0 = plant.time_s
-    body.enable(t0)
     # Eq. 1 holds the tip where it starts (no task here); Eq. 2 ignores it
     red_x, red_z = ctrl.re[0] + ctrl.anchor_x, ctrl.re[1]
     every = max(1, n // 20)
@@ -285,7 +289,7 @@ def run_closed_loop(
         tick_us = (perf() - tick0) * 1e-3
         plant.truth(truth)
         row = trace[k]
-        row[:53] = (
+        row[:i_tick] = (
             t, out.phase, out.step_count, out.support_leg, out.lean,
             out.re_x, out.re_z, out.rs_x, out.rs_z, out.rw_x, out.rw_z,
             out.feet_x[0], out.feet_x[1], out.xz, out.xzd, out.region_lo, out.region_hi,
@@ -297,8 +301,8 @@ def run_closed_loop(
             truth.cop_x, truth.cop_y, truth.normal_force_n, truth.cop_margin_m, truth.support,
             truth.trunk_tilt_deg, truth.bar_internal_n,
         )  # fmt: skip
-        row[53] = tick_us
-        j0 = 55
+        row[i_tick] = tick_us
+        j0 = i_tick + 2
         row[j0 : j0 + n_j] = q_req
         row[j0 + n_j : j0 + 2 * n_j] = sent
         row[j0 + 2 * n_j : j0 + 3 * n_j] = obs.joints.position_rad
@@ -319,7 +323,7 @@ def run_closed_loop(
                 overruns += 1
                 deadline = now
         wall_now = time.perf_counter()
-        row[54] = (wall_now - last_wall) * 1e6
+        row[i_tick + 1] = (wall_now - last_wall) * 1e6
         last_wall = wall_now
         if progress is not None and k % every == 0:
             progress(k / n)

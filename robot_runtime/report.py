@@ -191,3 +191,71 @@ def text_summary(summary: dict[str, Any]) -> str:
     if summary.get("fell"):
         lines.append("  FELL: the ZMP including inertial forces left the support region")
     return "\n".join(lines)
+
+
+def write_session_plots(out: Path, result: Any, title: str) -> list[Path]:
+    """Plots of a closed-loop session (``session.png``): (a) measured CoP and static ZMP x
+    against the support region; (b) CoP y; (c) bar force, applied and measured; (d) tip and
+    shoulder x; (e) trunk tilt.  Step motion is shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    c = result.column
+    t = c("t")
+    phase = c("phase")
+    fig, axes = plt.subplots(5, 1, figsize=(9, 12), sharex=True)
+    a = axes[0]
+    _shade_steps(a, t, phase)
+    a.fill_between(
+        t,
+        c("region_lo_x"),
+        c("region_hi_x"),
+        color="tab:green",
+        alpha=0.15,
+        label="support region (model, x)",
+    )
+    a.plot(t, c("cop_x"), lw=0.8, label="measured CoP x")
+    a.plot(t, c("zmp_static_x"), lw=1.0, label="static ZMP x (model)")
+    a.plot(t, c("zmp_desired_x"), "--", lw=0.8, label="desired ZMP x")
+    a.set_ylabel("x [m]")
+    a.legend(fontsize=7, loc="best")
+    a.set_title("(a) centre of pressure and ZMP in x", fontsize=9)
+    a = axes[1]
+    _shade_steps(a, t, phase)
+    a.plot(t, c("cop_y"), lw=0.8, label="measured CoP y")
+    a.plot(t, c("cop_margin"), lw=0.8, label="CoP margin in the support polygon")
+    a.axhline(0.0, color="k", lw=0.5)
+    a.set_ylabel("[m]")
+    a.legend(fontsize=7, loc="best")
+    a.set_title("(b) lateral CoP (lean with J1/J8) and its margin", fontsize=9)
+    a = axes[2]
+    _shade_steps(a, t, phase)
+    a.plot(t, c("push_x"), lw=1.2, label="operator push x (applied)")
+    a.plot(t, c("f_x"), lw=0.8, label="bar force x (F/T, world, tared)")
+    a.set_ylabel("[N]")
+    a.legend(fontsize=7, loc="best")
+    a.set_title("(c) bar force", fontsize=9)
+    a = axes[3]
+    _shade_steps(a, t, phase)
+    a.plot(t, c("re_x"), lw=1.0, label="tip (controller)")
+    a.plot(t, c("tip_true_x"), lw=0.8, label="tip (measured)")
+    a.plot(t, c("rs_x"), lw=1.0, label="shoulder (controller)")
+    a.set_ylabel("x [m]")
+    a.legend(fontsize=7, loc="best")
+    a.set_title("(d) arm tip and shoulder", fontsize=9)
+    a = axes[4]
+    _shade_steps(a, t, phase)
+    a.plot(t, c("trunk_tilt_deg"), lw=0.9)
+    a.set_ylabel("[deg]")
+    a.set_xlabel("t [s]")
+    a.set_title("(e) trunk tilt (shaded: step motion)", fontsize=9)
+    for a in axes:
+        a.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = out / "session.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return [path]

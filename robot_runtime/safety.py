@@ -30,6 +30,28 @@ class SafetyLimits:
     upper_rad: FloatArray
     max_velocity_radps: FloatArray
 
+    def __post_init__(self) -> None:
+        n = len(self.joint_names)
+        for label, values in (
+            ("lower_rad", self.lower_rad),
+            ("upper_rad", self.upper_rad),
+            ("max_velocity_radps", self.max_velocity_radps),
+        ):
+            if np.shape(values) != (n,):
+                raise ValueError(f"safety limits: {label} has shape {np.shape(values)}, not ({n},)")
+            if not np.all(np.isfinite(values)):
+                raise ValueError(f"safety limits: {label} must be finite")
+        for i, name in enumerate(self.joint_names):
+            if not self.lower_rad[i] <= self.upper_rad[i]:
+                raise ValueError(
+                    f"safety limits: {name}: lower_rad {self.lower_rad[i]} > "
+                    f"upper_rad {self.upper_rad[i]}"
+                )
+            if self.max_velocity_radps[i] < 0.0:
+                raise ValueError(
+                    f"safety limits: {name}: max_velocity_radps {self.max_velocity_radps[i]} < 0"
+                )
+
     @classmethod
     def from_description(
         cls, d: RobotDescription, max_velocity_radps: float | None = None
@@ -73,19 +95,44 @@ class SafetyStage:
 
     def resync(self, measured_rad: FloatArray) -> None:
         """Start again from measured joint positions (after enable, a fault or a reconnect);
-        positions outside the limits are brought inside."""
-        np.clip(measured_rad, self.limits.lower_rad, self.limits.upper_rad, out=self.last_sent)
+        positions outside the limits are brought inside.
+
+        Raises:
+            ValueError: wrong length or a non-finite position (the last command is unchanged).
+        """
+        measured = np.asarray(measured_rad, dtype=np.float64)
+        self._check_shape(measured, "measured positions")
+        if not np.all(np.isfinite(measured)):
+            bad = [self.limits.joint_names[i] for i in np.flatnonzero(~np.isfinite(measured))]
+            raise ValueError(f"safety stage: cannot resync, non-finite position of {bad}")
+        np.clip(measured, self.limits.lower_rad, self.limits.upper_rad, out=self.last_sent)
+
+    def _check_shape(self, values: FloatArray, what: str) -> None:
+        if values.shape != self.last_sent.shape:
+            raise ValueError(
+                f"safety stage: {what} have shape {values.shape}, "
+                f"not ({self.last_sent.shape[0]},) (one per joint)"
+            )
 
     def apply(self, requested_rad: FloatArray, dt: float) -> FloatArray:
         """The command that may be sent this tick (rad); ``dt`` is the period (s).
 
         Raises:
             RuntimeError: :meth:`resync` was never called (there is no last command to hold).
+            ValueError: ``requested_rad`` is not one value per joint (a shorter array or a
+                scalar is never broadcast), or ``dt`` is negative or not finite; nothing is
+                changed.
         """
         last = self.last_sent
         if not np.all(np.isfinite(last)):
             raise RuntimeError("safety stage used before resync() with measured positions")
-        self.requested[:] = requested_rad
+        if not (math.isfinite(dt) and dt >= 0.0):
+            # A negative dt would invert the step window (every joint pushed down by |v dt|),
+            # a NaN one would make the command NaN.
+            raise ValueError(f"safety stage: dt must be finite and >= 0, got {dt}")
+        requested = np.asarray(requested_rad, dtype=np.float64)
+        self._check_shape(requested, "requested goals")
+        self.requested[:] = requested
         sent = self._sent
         if not np.all(np.isfinite(self.requested)):
             self.counters.refused_nonfinite += 1

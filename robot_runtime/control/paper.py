@@ -330,6 +330,38 @@ class PaperController:
         d = math.hypot(xe - xs, ze - zs)
         return m.arm_reach[0] < d < m.arm_reach[1]
 
+    def present_output(self) -> ControllerOutput:
+        """:attr:`out` filled with the present pose (double support, nothing integrated): the
+        pose a body must be in before the first :meth:`update` (bring-up, sim placement)."""
+        out = self.out
+        pose = out.pose
+        f0, f1 = self.feet
+        ax = self.anchor_x
+        centre = self._hull_centre(f0, f1)
+        self.u_and_gradient(
+            self.rs[0],
+            self.rs[1],
+            f0,
+            f1,
+            centre,
+            0.5 * (f0 + f1),
+            self.re[0],
+            self.re[1],
+            0.0,
+            0.0,
+            0.0,
+            pose,
+        )
+        out.phase = self.phase
+        out.support_leg = -1
+        out.lean = 0.0
+        out.joint_angles = pose.joint_angles()
+        out.rs_x, out.rs_z = self.rs[0] + ax, self.rs[1]
+        out.re_x, out.re_z = self.re[0] + ax, self.re[1]
+        out.feet_x[0], out.feet_x[1] = f0 + ax, f1 + ax
+        out.w_norm = pose.sin_elbow
+        return out
+
     # ------------------------------------------------------------------ the tick
     def update(
         self,

@@ -7,6 +7,7 @@ Vectors are ``(x, z)``: world x forward, z up (the paper's x and y).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 from robot_runtime.config import Table, load_toml, resolve
@@ -58,6 +59,9 @@ class ControllerParams:
         step_directions: which assumed steps are evaluated.
         lean_gain: scales the lateral pelvis shift of a step on robots with roll joints
             (1.0 puts the centre of mass over the support ankle; ``control/whole_body.py``).
+        push_envelope_n: the largest steady push on the bar (N) this robot and controller are
+            known to follow without falling (``bench/push_envelope.py``); scenarios asking for
+            more are refused.  Infinite when not measured.
     """
 
     source: str
@@ -91,6 +95,7 @@ class ControllerParams:
     min_double_support: float
     step_directions: str
     lean_gain: float = 1.0
+    push_envelope_n: float = math.inf
 
     @property
     def phase_i_time(self) -> float:
@@ -177,6 +182,8 @@ def parse_params(root: Table, source: str) -> ControllerParams:
     directions = ju.text("directions", "both", choices=DIRECTIONS)
     le = root.table("lean", required=False)
     lean_gain = le.number("gain", 1.0, nonnegative=True, hi=3.0)
+    en = root.table("envelope", required=False)
+    envelope = en.number("push_n", math.inf, positive=True) if en.has("push_n") else math.inf
     root.finish()
     return ControllerParams(
         source=source,
@@ -210,4 +217,5 @@ def parse_params(root: Table, source: str) -> ControllerParams:
         min_double_support=min_ds,
         step_directions=directions,
         lean_gain=lean_gain,
+        push_envelope_n=envelope,
     )

@@ -1,0 +1,42 @@
+"""Backends found by name: one table, imported lazily, each failure with its own message.
+
+A *body backend* turns a robot description, a controller and a scenario into a body and a
+plant for :func:`robot_runtime.loop.run_closed_loop`.  Adding one is one line here.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+from robot_runtime.errors import ConfigError
+
+#: name -> (module, factory)
+BODY_BACKENDS: dict[str, tuple[str, str]] = {
+    "sim": ("sim_backend.backend", "make_sim"),
+}
+
+
+def body_backend(name: str) -> Callable[..., Any]:
+    """The factory of the body backend ``name``.
+
+    Raises:
+        ConfigError: unknown name (the known ones are listed), its module failed to import
+            (the import error is kept), or the module lacks the factory.
+    """
+    try:
+        module_name, attr = BODY_BACKENDS[name]
+    except KeyError:
+        known = ", ".join(sorted(BODY_BACKENDS))
+        raise ConfigError("<backend>", "", name, f"unknown body backend; known: {known}") from None
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ConfigError(
+            "<backend>", "", name, f"backend module {module_name} failed to import: {exc}"
+        ) from exc
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise ConfigError("<backend>", "", name, f"{module_name} has no factory {attr}()")
+    return factory  # type: ignore[no-any-return]

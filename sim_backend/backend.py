@@ -1,0 +1,212 @@
+"""The direct sim backend: the 14-DOF robot in MuJoCo behind the HAL, ready for the loop.
+
+:func:`make_sim` builds, from the robot description alone, the MuJoCo model, the simulated
+servo bus and F/T sensor, the safety stage and the :class:`~robot_runtime.body.Body`, places the
+robot in the controller's initial pose with its soles on the floor, and returns a
+:class:`SimPlant` that steps the physics (with the operator's push) between control ticks and
+reports what only a simulator knows (true centre of pressure, falls, trunk tilt, the bar's
+internal force).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from robot_runtime.body import Body
+from robot_runtime.control.paper import PaperController
+from robot_runtime.control.whole_body import WholeBodyMap
+from robot_runtime.description import RobotDescription
+from robot_runtime.loop import SUPPORT_CODES, SensorMount, TruthSample
+from robot_runtime.safety import SafetyLimits, SafetyStage
+from sim_backend.devices import SimForceTorqueSensor, SimServoBus
+from sim_backend.mjcf import build_model
+from sim_backend.model import ModelIndex
+from sim_backend.operator import OperatorProfile
+from sim_backend.support import box_sole_corners, convex_hull, signed_distance
+from sim_backend.world import SimWorld
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class SimOptions:
+    """Options of the direct sim backend.
+
+    Attributes:
+        physics_dt_s: MuJoCo time step (s).
+        seed: seeds the sensor noise generator.
+        ft_noise_n: standard deviation of the F/T force noise (N); torque noise is 1/20 of it
+            in N·m (a bar of ~5 cm lever).
+        max_tilt_deg: trunk tilt counted as a fall (deg).
+        ft_stop_s: the F/T sensor stops streaming after this simulated time (fault injection).
+    """
+
+    physics_dt_s: float = 0.001
+    seed: int = 0
+    ft_noise_n: float = 0.0
+    max_tilt_deg: float = 45.0
+    ft_stop_s: float | None = None
+
+
+class SimPlant:
+    """Time for the loop (:class:`robot_runtime.loop.Plant`): physics substeps with the operator's
+    push applied at every substep, and the simulator's ground truth."""
+
+    def __init__(
+        self, world: SimWorld, index: ModelIndex, operator: OperatorProfile, control_dt_s: float
+    ) -> None:
+        self.world = world
+        self.index = index
+        self.operator = operator
+        ratio = control_dt_s / world.timestep_s
+        self.substeps = round(ratio)
+        if self.substeps < 1 or abs(ratio - self.substeps) > 1e-6:
+            raise ValueError(
+                f"control period {control_dt_s} s is not a whole number of "
+                f"physics steps of {world.timestep_s} s"
+            )
+        self._t0 = world.time_s
+        self.push = np.zeros(3)
+        m = world.model
+        self._sizes = [np.array(m.geom_size[g]) for g in index.sole_geoms]
+        self._weld_rows: NDArray[np.intp] = np.zeros(0, dtype=np.intp)
+        self._bar_weight = np.zeros(3)
+        if index.weld_eq >= 0:
+            # weight of everything hanging on the bar: the bar and the sensor subtree
+            bar = int(m.site_bodyid[index.weld_sites[0]])
+            mass = float(m.body_subtreemass[bar])
+            self._bar_weight[:] = (0.0, 0.0, -mass * float(-m.opt.gravity[2]))
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time (s)."""
+        return self.world.time_s
+
+    def advance(self, dt: float) -> None:
+        """Step the physics through one control period, pushing the bar at every substep."""
+        world = self.world
+        # The operator holds the handle on the sensor's tool side: the push goes on the sensor
+        # body, at its centre of mass (its centre), so all of it passes through the sensor.
+        xfrc = world.data.xfrc_applied[self.index.push_body]
+        for _ in range(self.substeps):
+            f = self.operator.force_at(world.time_s - self._t0)
+            self.push[:] = f
+            xfrc[:3] = f
+            xfrc[3:] = 0.0
+            world.step(1)
+
+    def _bar_internal(self) -> float:
+        """Shear between the hands through the bar (N): the part of the weld's force that the
+        bar's own load balance does not explain, |F_weld + (push + weight) / 2|."""
+        idx = self.index
+        if idx.weld_eq < 0:
+            return math.nan
+        d = self.world.data
+        rows = np.flatnonzero(
+            (d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id == idx.weld_eq)
+        )
+        if rows.size < 3:
+            return math.nan
+        f_weld = np.asarray(d.efc_force[rows[:3]], dtype=float)
+        load = self.push + self._bar_weight
+        return float(np.linalg.norm((f_weld + 0.5 * load)[[0, 2]]))
+
+    def truth(self, out: TruthSample) -> None:
+        """Fill ``out`` with the true CoP, its margin in the support polygon, contacts, tilt,
+        fall, push, the bar centre's position and the bar's internal force."""
+        world = self.world
+        d = world.data
+        out.cop_x, out.cop_y, out.normal_force_n = world.centre_of_pressure()
+        contacts = world.foot_contacts()
+        out.support = (SUPPORT_CODES["left"] if contacts.left else 0) + (
+            SUPPORT_CODES["right"] if contacts.right else 0
+        )
+        corners = [
+            box_sole_corners(d.geom_xpos[g], d.geom_xmat[g], size)
+            for g, size, on in zip(
+                self.index.sole_geoms, self._sizes, (contacts.left, contacts.right), strict=True
+            )
+            if on
+        ]
+        if corners:
+            hull = convex_hull(np.concatenate(corners))
+            out.cop_margin_m = signed_distance(hull, out.cop_x, out.cop_y)
+        else:
+            out.cop_margin_m = math.nan
+        out.trunk_tilt_deg = world.trunk_tilt_deg()
+        out.fell = world.fell()
+        out.push_n[:] = self.push
+        p = world.bar_point_w()
+        out.tip_x, out.tip_z = float(p[0]), float(p[2])
+        out.bar_internal_n = self._bar_internal()
+
+
+@dataclass(slots=True)
+class SimRobot:
+    """Everything the loop needs from the sim backend."""
+
+    body: Body
+    plant: SimPlant
+    mount: SensorMount
+    world: SimWorld
+    bus: SimServoBus
+    sensor: SimForceTorqueSensor
+
+
+def place(world: SimWorld, index: ModelIndex, hip_x: float, hip_z: float, q: FloatArray) -> None:
+    """Put the robot at joint angles ``q`` (rad, description order) with the trunk upright and
+    the hip axis's middle at ``(hip_x, 0, hip_z)`` (m, world), at rest."""
+    d = world.data
+    d.qpos[:] = 0.0
+    d.qvel[:] = 0.0
+    r = index.root_qpos_adr
+    d.qpos[r : r + 7] = (hip_x, 0.0, hip_z, 1.0, 0.0, 0.0, 0.0)
+    d.qpos[index.qpos_adr] = q
+    d.ctrl[index.actuator_id] = q
+    world.forward()
+
+
+def make_sim(
+    description: RobotDescription,
+    controller: PaperController,
+    operator: OperatorProfile,
+    control_dt_s: float,
+    options: SimOptions | None = None,
+) -> SimRobot:
+    """Build the simulated robot in ``controller``'s initial pose (see the module docstring).
+
+    Raises:
+        ValueError: the control period is not a whole number of physics steps.
+        UnreachablePoseError: the controller's initial pose has no inverse kinematics.
+    """
+    opts = options or SimOptions()
+    model = build_model(description, timestep_s=opts.physics_dt_s)
+    index = ModelIndex.from_model(model, description)
+    world = SimWorld(model, max_tilt_deg=opts.max_tilt_deg)
+    out = controller.present_output()
+    wb = WholeBodyMap(description, controller.model, controller.params.lean_gain)
+    q0 = np.zeros(len(description.joints))
+    wb.targets(out, q0)
+    place(world, index, out.pose.hx + controller.anchor_x, out.pose.hz, q0)
+    bus = SimServoBus(world, description)
+    rng = np.random.default_rng(opts.seed)
+    sensor = SimForceTorqueSensor(
+        world,
+        noise_force_n=opts.ft_noise_n,
+        noise_torque_nm=opts.ft_noise_n / 20.0,
+        rng=rng if opts.ft_noise_n > 0.0 else None,
+        stopped_after_s=opts.ft_stop_s,
+    )
+    safety = SafetyStage(SafetyLimits.from_description(description))
+    body = Body(bus, sensor, safety)
+    names = description.joint_names
+    left_sh = names.index(description.joint("shoulder_pitch", "left").name)
+    left_el = names.index(description.joint("elbow", "left").name)
+    mount = SensorMount(left_sh, left_el, 0.0, 1.0)
+    plant = SimPlant(world, index, operator, control_dt_s)
+    return SimRobot(body, plant, mount, world, bus, sensor)
