@@ -76,8 +76,7 @@ class Body:
         """
         obs = self._obs
         obs.joints.copy_from(self.bus.read())
-        tared = self.sensor.read()
-        raw = self.sensor.read_raw()
+        tared, raw = self.sensor.read_pair()
         obs.wrench.force_n[:] = tared.force_n
         obs.wrench.torque_nm[:] = tared.torque_nm
         obs.wrench.stamp_s = tared.stamp_s

@@ -281,11 +281,15 @@ class ForceTorqueSensor(_Device):
 
     def read(self) -> Wrench:
         """The latest tared wrench (N, N·m) in the sensor frame: raw minus the bias."""
+        return self.read_pair()[0]
+
+    def read_pair(self) -> tuple[Wrench, Wrench]:
+        """One sample as ``(tared, raw)``; both buffers are overwritten by the next read."""
         raw = self._sample()
         np.subtract(raw.force_n, self.bias_force_n, out=self._tared.force_n)
         np.subtract(raw.torque_nm, self.bias_torque_nm, out=self._tared.torque_nm)
         self._tared.stamp_s = raw.stamp_s
-        return self._tared
+        return self._tared, raw
 
     def tare(self, samples: int = 1) -> tuple[FloatArray, FloatArray]:
         """Set the bias to the mean of ``samples`` raw readings (bar unloaded); returns it.

@@ -73,7 +73,7 @@ class SimPlant:
         self._t0 = world.time_s
         self.push = np.zeros(3)
         m = world.model
-        self._sizes = [np.array(m.geom_size[g]) for g in index.sole_geoms]
+        self._sizes = [tuple(float(v) for v in m.geom_size[g]) for g in index.sole_geoms]
         self._weld_rows: NDArray[np.intp] = np.zeros(0, dtype=np.intp)
         self._bar_weight = np.zeros(3)
         if index.weld_eq >= 0:
@@ -107,12 +107,12 @@ class SimPlant:
         if idx.weld_eq < 0:
             return math.nan
         d = self.world.data
-        rows = np.flatnonzero(
-            (d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id == idx.weld_eq)
-        )
-        if rows.size < 3:
+        # equality constraints come first among the constraint rows; the weld is the only one
+        if d.nefc < 3 or d.efc_type[0] != mujoco.mjtConstraint.mjCNSTR_EQUALITY:
             return math.nan
-        f_weld = np.asarray(d.efc_force[rows[:3]], dtype=float)
+        if d.efc_id[0] != idx.weld_eq:
+            return math.nan
+        f_weld = d.efc_force[:3]
         load = self.push + self._bar_weight
         return float(np.linalg.norm((f_weld + 0.5 * load)[[0, 2]]))
 
@@ -121,25 +121,28 @@ class SimPlant:
         fall, push, the bar centre's position and the bar's internal force."""
         world = self.world
         d = world.data
-        out.cop_x, out.cop_y, out.normal_force_n = world.centre_of_pressure()
-        contacts = world.foot_contacts()
+        contacts = world.contact_summary()
+        out.cop_x, out.cop_y, out.normal_force_n = contacts.x, contacts.y, contacts.fz
         out.support = (SUPPORT_CODES["left"] if contacts.left else 0) + (
             SUPPORT_CODES["right"] if contacts.right else 0
         )
-        corners = [
-            box_sole_corners(d.geom_xpos[g], d.geom_xmat[g], size)
-            for g, size, on in zip(
-                self.index.sole_geoms, self._sizes, (contacts.left, contacts.right), strict=True
-            )
-            if on
-        ]
+        corners: list[tuple[float, float]] = []
+        for g, size, on in zip(
+            self.index.sole_geoms, self._sizes, (contacts.left, contacts.right), strict=True
+        ):
+            if on:
+                corners += box_sole_corners(d.geom_xpos[g], d.geom_xmat[g], size)
         if corners:
-            hull = convex_hull(np.concatenate(corners))
-            out.cop_margin_m = signed_distance(hull, out.cop_x, out.cop_y)
+            out.cop_margin_m = signed_distance(convex_hull(corners), out.cop_x, out.cop_y)
         else:
             out.cop_margin_m = math.nan
-        out.trunk_tilt_deg = world.trunk_tilt_deg()
-        out.fell = world.fell()
+        out.trunk_tilt_deg = tilt = world.trunk_tilt_deg()
+        if contacts.stray_geom is not None:
+            out.fell = f"geom {contacts.stray_geom!r} touches the floor"
+        elif tilt > world.max_tilt_deg:
+            out.fell = f"trunk tilt {tilt:.1f} deg exceeds {world.max_tilt_deg:.1f} deg"
+        else:
+            out.fell = None
         out.push_n[:] = self.push
         p = world.bar_point_w()
         out.tip_x, out.tip_z = float(p[0]), float(p[2])

@@ -389,8 +389,18 @@ class SimServoBus(ServoBus):
         now = self.world.time_s
         dt = now - self._t_thermal
         self._t_thermal = now
-        if not dt > 0.0:  # also NaN (never configured) and a reset world (time went back)
-            dt = 0.0
+        if dt > 0.0:  # not NaN (never configured), nor a reset world (time went back), nor
+            # zero (a write right after a read: nothing advanced, skip the model's cost)
+            self._advance_models(dt)
+        for i in np.flatnonzero(self._temperature >= self.overheat_c):
+            self._latched[i] |= np.uint32(ERROR_OVERHEATING)
+            self._torque_off(int(i))
+        for i in np.flatnonzero(self._overload_timer >= self.overload_time_s):
+            self._latched[i] |= np.uint32(ERROR_OVERLOAD)
+            self._torque_off(int(i))
+
+    def _advance_models(self, dt: float) -> None:
+        """Advance the thermal and overload timers by ``dt`` seconds of held effort."""
         s = self.servo
         effort = self._tmp
         np.take(self.world.data.actuator_force, self._act, out=effort)
@@ -406,12 +416,6 @@ class SimServoBus(ServoBus):
         effort += s.ambient_c
         alpha = -math.expm1(-dt / s.thermal_time_constant_s)
         self._temperature += alpha * (effort - self._temperature)
-        for i in np.flatnonzero(self._temperature >= self.overheat_c):
-            self._latched[i] |= np.uint32(ERROR_OVERHEATING)
-            self._torque_off(int(i))
-        for i in np.flatnonzero(self._overload_timer >= self.overload_time_s):
-            self._latched[i] |= np.uint32(ERROR_OVERLOAD)
-            self._torque_off(int(i))
 
     def _report_new_latches(self) -> None:
         new = np.flatnonzero(self._latched & ~self._reported)

@@ -44,6 +44,18 @@ class FootContacts(NamedTuple):
     right: bool
 
 
+class ContactSummary(NamedTuple):
+    """One pass over the contacts: CoP ``(x, y)`` in m (NaN unloaded), total normal force
+    ``fz`` in N, which soles touch, and the name of a non-sole geom touching the floor."""
+
+    x: float
+    y: float
+    fz: float
+    left: bool
+    right: bool
+    stray_geom: str | None
+
+
 class SimWorld:
     """One MuJoCo model and its data (see the module docstring).
 
@@ -200,7 +212,80 @@ class SimWorld:
             right = right or other == right_id
         return FootContacts(left, right)
 
+    def contact_summary(self) -> ContactSummary:
+        """CoP, foot contacts and a non-sole floor contact in one vectorised pass over the
+        contacts: what :meth:`centre_of_pressure`, :meth:`foot_contacts` and the contact part
+        of :meth:`fell` give, at a fraction of their cost (for the per-tick ground truth).
+
+        With an elliptic friction cone the first constraint row of a contact is its normal
+        force; with a pyramidal one this falls back to :meth:`centre_of_pressure`.
+
+        Raises:
+            ValueError: the model lacks the floor or a sole geom.
+        """
+        floor = self.id_of(mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM, "contact_summary")
+        left_id, right_id = self._sole_ids("contact_summary")
+        d = self.data
+        n = d.ncon
+        if n == 0:
+            return ContactSummary(math.nan, math.nan, 0.0, False, False, None)
+        if self.model.opt.cone != mujoco.mjtCone.mjCONE_ELLIPTIC:
+            x, y, fz = self.centre_of_pressure()
+            contacts = self.foot_contacts()
+            return ContactSummary(x, y, fz, contacts.left, contacts.right, self._stray_geom())
+        # Plain floats over a handful of contacts beat numpy's per-call cost here.
+        con = d.contact
+        force = d.efc_force
+        left = right = False
+        stray: str | None = None
+        sx = sy = total = 0.0
+        for (g1, g2), excluded, adr, pos in zip(
+            con.geom[:n].tolist(),
+            con.exclude[:n].tolist(),
+            con.efc_address[:n].tolist(),
+            con.pos[:n].tolist(),
+            strict=True,
+        ):
+            if excluded:
+                continue
+            if g1 == floor:
+                other = g2
+            elif g2 == floor:
+                other = g1
+            else:
+                continue
+            if other == left_id:
+                left = True
+            elif other == right_id:
+                right = True
+            else:
+                if stray is None:
+                    stray = self._geom_name(other)
+                continue
+            # the first row of an elliptic contact is its normal force; the floor is flat
+            fn = float(force[adr])
+            sx += fn * pos[0]
+            sy += fn * pos[1]
+            total += fn
+        if total <= 0.0:
+            return ContactSummary(math.nan, math.nan, total, left, right, stray)
+        return ContactSummary(sx / total, sy / total, total, left, right, stray)
+
     # ------------------------------------------------------------------ posture and falls
+
+    def _stray_geom(self) -> str | None:
+        """Name of the first geom other than a sole that touches the floor, if any."""
+        floor = self.id_of(mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM, "fell")
+        soles = self._sole_ids("fell")
+        for i in range(self.data.ncon):
+            con = self.data.contact[i]
+            if con.exclude != 0:
+                continue
+            g1, g2 = int(con.geom[0]), int(con.geom[1])
+            other = g2 if g1 == floor else g1 if g2 == floor else -1
+            if other >= 0 and other not in soles:
+                return self._geom_name(other)
+        return None
 
     def trunk_tilt_deg(self) -> float:
         """Angle (deg) between the trunk body's z axis and the world's z axis.
@@ -219,16 +304,9 @@ class SimWorld:
         Raises:
             ValueError: the model lacks the floor, a sole geom or the trunk.
         """
-        floor = self.id_of(mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM, "fell")
-        soles = self._sole_ids("fell")
-        for i in range(self.data.ncon):
-            con = self.data.contact[i]
-            if con.exclude != 0:
-                continue
-            g1, g2 = int(con.geom[0]), int(con.geom[1])
-            other = g2 if g1 == floor else g1 if g2 == floor else -1
-            if other >= 0 and other not in soles:
-                return f"geom {self._geom_name(other)!r} touches the floor"
+        stray = self._stray_geom()
+        if stray is not None:
+            return f"geom {stray!r} touches the floor"
         tilt = self.trunk_tilt_deg()
         if tilt > self.max_tilt_deg:
             return f"trunk tilt {tilt:.1f} deg exceeds {self.max_tilt_deg:.1f} deg"
