@@ -156,40 +156,24 @@ def _run_session(
     """A scenario on the physics sim: the 14-DOF robot behind the HAL, closed loop."""
     from robot_runtime import report, session
     from robot_runtime.config import Table
-    from robot_runtime.control.paper import PaperController
-    from robot_runtime.loop import run_closed_loop
-    from robot_runtime.model.sagittal import SagittalModel
-    from robot_runtime.registry import body_backend
-    from sim_backend.backend import SimOptions
     from sim_backend.operator import parse_operator
 
     table = scenario.operator or Table({}, scenario.source, "operator")
     operator = parse_operator(table, seed=scenario.seed, envelope_n=params.push_envelope_n)
-    model = SagittalModel.from_description(description)
-    controller = PaperController(model, params)
     dt = scenario.control_dt_s
-    make = body_backend("sim")
-    robot = make(
-        description,
-        controller,
-        operator,
-        dt,
-        SimOptions(physics_dt_s=scenario.physics_dt_s, seed=scenario.seed),
-    )
     show = not args.quiet and sys.stderr.isatty()
 
     def progress(fraction: float) -> None:
         print(f"\r  running {scenario.name}: {fraction:4.0%}", end="", file=sys.stderr, flush=True)
 
-    result = run_closed_loop(
+    result = session.run_sim_session(
         description,
         params,
-        robot.body,
-        robot.plant,
-        robot.mount,
+        operator,
         scenario.duration_s,
         dt,
-        controller=controller,
+        physics_dt_s=scenario.physics_dt_s,
+        seed=scenario.seed,
         realtime=args.realtime or scenario.clock == "realtime",
         progress=progress if show else None,
     )

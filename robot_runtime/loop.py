@@ -176,6 +176,7 @@ class LoopResult:
     wall_s: float
     overruns: int
     events: list[tuple[float, str, str]]
+    reach_limited_ticks: int = 0
 
     def column(self, name: str) -> FloatArray:
         """One trace column by name."""
@@ -334,5 +335,14 @@ def run_closed_loop(
         body.disable(plant.time_s - t0, "end of run")
     events = [(e.t, e.event, e.reason) for e in body.events]
     return LoopResult(
-        cols, trace[:k], list(ctrl.steps), fault, fell, fall_t, wall, overruns, events
+        cols,
+        trace[:k],
+        list(ctrl.steps),
+        fault,
+        fell,
+        fall_t,
+        wall,
+        overruns,
+        events,
+        ctrl.reach_limited_ticks,
     )

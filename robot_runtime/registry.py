@@ -13,8 +13,8 @@ from typing import Any
 from robot_runtime.errors import ConfigError
 
 #: name -> (module, factory)
-BODY_BACKENDS: dict[str, tuple[str, str]] = {
-    "sim": ("sim_backend.backend", "make_sim"),
+BODY_BACKENDS: dict[str, tuple[str, str, str]] = {
+    "sim": ("sim_backend.backend", "make_sim", "SimOptions"),
 }
 
 
@@ -25,8 +25,18 @@ def body_backend(name: str) -> Callable[..., Any]:
         ConfigError: unknown name (the known ones are listed), its module failed to import
             (the import error is kept), or the module lacks the factory.
     """
+    return _load(name, 1)
+
+
+def body_options(name: str) -> Callable[..., Any]:
+    """The options class of the body backend ``name`` (errors as :func:`body_backend`)."""
+    return _load(name, 2)
+
+
+def _load(name: str, which: int) -> Callable[..., Any]:
     try:
-        module_name, attr = BODY_BACKENDS[name]
+        entry = BODY_BACKENDS[name]
+        module_name, attr = entry[0], entry[which]
     except KeyError:
         known = ", ".join(sorted(BODY_BACKENDS))
         raise ConfigError("<backend>", "", name, f"unknown body backend; known: {known}") from None

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 
 from robot_runtime.analysis import least_squares_slope, min_mean
 from robot_runtime.control.params import ControllerParams
+from robot_runtime.description import RobotDescription
 from robot_runtime.loop import SUPPORT_CODES, LoopResult
 
 FloatArray = NDArray[np.float64]
@@ -144,6 +146,7 @@ def summarise_session(
         "bar_internal_force_max_n": (
             float(np.nanmax(internal)) if np.isfinite(internal).any() else None
         ),
+        "reach_limited_fraction": result.reach_limited_ticks / n if n else 0.0,
         "realtime_factor": duration / result.wall_s if result.wall_s > 0 else None,
         "overruns": result.overruns,
         "trace_sha256": trace_sha256(result),
@@ -215,3 +218,49 @@ def text_summary(summary: dict[str, Any]) -> str:
     if summary.get("fault"):
         lines.append(f"  FAULT: {summary['fault']}")
     return "\n".join(lines)
+
+
+def run_sim_session(
+    description: RobotDescription,
+    params: ControllerParams,
+    operator: object,
+    duration_s: float,
+    control_dt_s: float,
+    *,
+    physics_dt_s: float = 0.001,
+    seed: int = 0,
+    backend: str = "sim",
+    options: object | None = None,
+    realtime: bool = False,
+    progress: Callable[[float], None] | None = None,
+) -> LoopResult:
+    """Build the robot on a body backend (found by name) and run the closed loop.
+
+    ``operator`` is the backend's operator profile; ``options`` its options object (default:
+    built from ``physics_dt_s`` and ``seed``).  The composition used by ``robot-runtime sim``,
+    the benchmarks and the tests.
+    """
+    from robot_runtime.control.paper import PaperController
+    from robot_runtime.loop import run_closed_loop
+    from robot_runtime.model.sagittal import SagittalModel
+    from robot_runtime.registry import body_backend, body_options
+
+    controller = PaperController(SagittalModel.from_description(description), params)
+    opts = (
+        options
+        if options is not None
+        else body_options(backend)(physics_dt_s=physics_dt_s, seed=seed)
+    )
+    robot = body_backend(backend)(description, controller, operator, control_dt_s, opts)
+    return run_closed_loop(
+        description,
+        params,
+        robot.body,
+        robot.plant,
+        robot.mount,
+        duration_s,
+        control_dt_s,
+        controller=controller,
+        realtime=realtime,
+        progress=progress,
+    )

@@ -144,6 +144,16 @@ class PaperController:
         self.params = params
         p = params
         self._kzu = 0.5 * p.k_z if p.uz_convention == "eq7" else p.k_z
+        # shoulder-tip distances where w / w_max = reach_limit_w (None: no limit)
+        self._reach: tuple[float, float] | None = None
+        self.reach_limited_ticks = 0
+        if p.reach_limit_w > 0.0:
+            lu, lf = model.l_upper, model.l_fore
+            c = math.sqrt(1.0 - p.reach_limit_w**2)
+            self._reach = (
+                math.sqrt(lu * lu + lf * lf - 2.0 * lu * lf * c),
+                math.sqrt(lu * lu + lf * lf + 2.0 * lu * lf * c),
+            )
         self._ground = 0.0
         self._az = model.ankle_height
         self.out = ControllerOutput()
@@ -536,8 +546,32 @@ class PaperController:
         vs[1] += (-gz - ds[1] * vs[1]) / ms[1] * dt
         rs[0] += vs[0] * dt
         rs[1] += vs[1] * dt
+        if self._reach is not None:
+            self._limit_reach()
         self._t_prev = t
         return out
+
+    def _limit_reach(self) -> None:
+        """Keep the tip where the arm's normalised manipulability is at least
+        ``params.reach_limit_w``: project it onto the allowed shell around the shoulder and drop
+        the velocity component that leaves the shell (the arm stiffens at its workspace edge)."""
+        assert self._reach is not None
+        d_min, d_max = self._reach
+        re, ve, rs = self.re, self.ve, self.rs
+        dx = re[0] - rs[0]
+        dz = re[1] - rs[1]
+        d = math.hypot(dx, dz)
+        if d_min <= d <= d_max or d == 0.0:
+            return
+        target = d_max if d > d_max else d_min
+        ux, uz = dx / d, dz / d
+        re[0] = rs[0] + ux * target
+        re[1] = rs[1] + uz * target
+        radial = ve[0] * ux + ve[1] * uz
+        if (radial > 0.0) == (d > d_max):
+            ve[0] -= radial * ux
+            ve[1] -= radial * uz
+        self.reach_limited_ticks += 1
 
     def _judge(self, t: float, f0: float, f1: float) -> None:
         """Eq. 8: compare U_m1 with U_m2 of the assumed forward and backward steps; start one."""

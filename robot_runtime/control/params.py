@@ -29,6 +29,8 @@ class ControllerParams:
     Attributes:
         arm_law: ``eq1`` (position impedance, tracks r_ed) or ``eq2`` (admittance, force only).
         m_e, d_e, k_e: desired arm-tip impedance per axis (kg, N·s/m, N/m).
+        reach_limit_w: the tip is stopped where the arm's w / w_max would fall below this
+            (0: no limit, the paper's Eq. 1/2 as printed; an out-of-reach tip is then a fault).
         m_s, d_s: desired shoulder impedance per axis (kg, N·s/m).
         k_a: weight of U_a per axis (N/m).
         k_z: weight of U_z (N/m).
@@ -96,6 +98,7 @@ class ControllerParams:
     step_directions: str
     lean_gain: float = 1.0
     push_envelope_n: float = math.inf
+    reach_limit_w: float = 0.0
 
     @property
     def phase_i_time(self) -> float:
@@ -143,6 +146,7 @@ def parse_params(root: Table, source: str) -> ControllerParams:
     m_e = _vec2(arm, "mass_kg", positive=True)
     d_e = _vec2(arm, "damping_nspm", positive=True)
     k_e = _vec2(arm, "stiffness_npm", positive=True)
+    reach_limit_w = arm.number("reach_limit_w", 0.0, nonnegative=True, hi=0.99)
 
     sh = root.table("shoulder")
     m_s = _vec2(sh, "mass_kg", positive=True)
@@ -218,4 +222,5 @@ def parse_params(root: Table, source: str) -> ControllerParams:
         step_directions=directions,
         lean_gain=lean_gain,
         push_envelope_n=envelope,
+        reach_limit_w=reach_limit_w,
     )
