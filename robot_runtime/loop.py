@@ -31,7 +31,7 @@ from robot_runtime.control.paper import PaperController, StepRecord
 from robot_runtime.control.params import ControllerParams
 from robot_runtime.control.whole_body import WholeBodyMap
 from robot_runtime.description import RobotDescription
-from robot_runtime.errors import ControlError, HalError
+from robot_runtime.errors import CommunicationError, ControlError, HalError
 from robot_runtime.model.sagittal import SagittalModel
 
 FloatArray = NDArray[np.float64]
@@ -214,6 +214,7 @@ def run_closed_loop(
     control_dt_s: float,
     controller: PaperController | None = None,
     tare_samples: int = 20,
+    ft_timeout_s: float = 0.05,
     realtime: bool = False,
     progress: Callable[[float], None] | None = None,
 ) -> LoopResult:
@@ -230,6 +231,8 @@ def run_closed_loop(
         control_dt_s: control period (s).
         controller: a controller built for the robot's present pose (default: a new one).
         tare_samples: unloaded samples for the F/T tare, one per control period.
+        ft_timeout_s: a wrench whose stamp has not advanced for this long is stale: the sensor
+            stopped streaming, the loop holds the robot and stops (s).
         realtime: pace ticks to wall-clock deadlines (else lockstep: as fast as possible).
         progress: called with the fraction done about every 5 %.
     """
@@ -262,6 +265,8 @@ def run_closed_loop(
     t0 = plant.time_s
     # Eq. 1 holds the tip where it starts (no task here); Eq. 2 ignores it
     red_x, red_z = ctrl.re[0] + ctrl.anchor_x, ctrl.re[1]
+    last_stamp, last_fresh = math.nan, 0.0
+    held = False
     every = max(1, n // 20)
     wall0 = time.perf_counter()
     deadline = wall0
@@ -273,6 +278,15 @@ def run_closed_loop(
         tick0 = perf()
         try:
             obs = body.read(t)
+            stamp = obs.wrench.stamp_s
+            if stamp != last_stamp:
+                last_stamp, last_fresh = stamp, t
+            elif t - last_fresh > ft_timeout_s:
+                raise CommunicationError(
+                    body.sensor.name,
+                    f"no new sample for {(t - last_fresh) * 1e3:.0f} ms: the sensor stopped "
+                    "streaming (check its cable and power; the robot is held)",
+                )
             fx, fz, my = est.bar_force(obs)
             if not (math.isfinite(fx) and math.isfinite(fz) and math.isfinite(my)):
                 raise ControlError("the F/T sensor gave no reading (the bar force is unknown)")
@@ -285,7 +299,12 @@ def run_closed_loop(
             break
         except HalError as exc:
             fault = f"t = {t:.3f} s: {exc}"
-            body.estop(t, f"device fault: {exc}")
+            if exc.device == body.sensor.name:
+                # the servos are fine: keep the robot standing where it is
+                body.hold(t, f"sensor fault: {exc}")
+                held = True
+            else:
+                body.estop(t, f"device fault: {exc}")
             break
         tick_us = (perf() - tick0) * 1e-3
         plant.truth(truth)
@@ -331,8 +350,8 @@ def run_closed_loop(
     else:
         k = n
     wall = time.perf_counter() - wall0
-    if fault is None and fell is None:
-        body.disable(plant.time_s - t0, "end of run")
+    if (fault is None and fell is None) or held:
+        body.disable(plant.time_s - t0, "end of run" if not held else "end of run after a hold")
     events = [(e.t, e.event, e.reason) for e in body.events]
     return LoopResult(
         cols,
