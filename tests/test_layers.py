@@ -46,6 +46,9 @@ def test_import_rules(path: Path) -> None:
     if rel.startswith(PURE):
         bad = sorted(n for n in names if n in PURE_FORBIDDEN or _top(n) in PURE_FORBIDDEN)
         assert not bad, f"{rel} is tick code and must not import {bad}"
+    if rel.startswith("robot_runtime/") and rel != "robot_runtime/cli.py":
+        backends = sorted(n for n in names if _top(n) in ("sim_backend", "drivers"))
+        assert not backends, f"{rel} imports {backends}: backends go through registry.py"
     if rel.startswith("sim_backend/"):
         assert not any(_top(n) == "drivers" for n in names), f"{rel} imports drivers"
     if "matplotlib" in {_top(n) for n in names}:
