@@ -69,6 +69,20 @@ def admittance_ratio(
     return float(np.mean(v[ok]) / np.mean(expected))
 
 
+def _period_stats(period: FloatArray, dt: float) -> dict[str, float | None]:
+    """Wall-clock period between ticks (µs) and its jitter against the control period."""
+    v = period[np.isfinite(period)]
+    if v.size == 0:
+        return {"median": None, "p99": None, "max": None, "jitter_p99": None}
+    jitter = np.abs(v - dt * 1e6)
+    return {
+        "median": float(np.median(v)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(v.max()),
+        "jitter_p99": float(np.percentile(jitter, 99)),
+    }
+
+
 def summarise_session(
     result: LoopResult, params: ControllerParams, robot: str, scenario: str, dt: float
 ) -> dict[str, Any]:
@@ -147,6 +161,7 @@ def summarise_session(
             float(np.nanmax(internal)) if np.isfinite(internal).any() else None
         ),
         "reach_limited_fraction": result.reach_limited_ticks / n if n else 0.0,
+        "period_us": _period_stats(c("period_us"), dt),
         "realtime_factor": duration / result.wall_s if result.wall_s > 0 else None,
         "overruns": result.overruns,
         "trace_sha256": trace_sha256(result),
