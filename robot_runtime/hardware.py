@@ -1,0 +1,125 @@
+"""Hardware configuration: which servo bus and which F/T sensor a body is made of.
+
+``configs/hardware/NAME.toml``::
+
+    [hardware]
+    summary = "..."
+
+    [servo_bus]
+    kind = "dynamixel"              # or "mitcan"
+    port = "/dev/ttyUSB0"           # dynamixel: a pyserial URL
+    baud = 1000000
+    # mitcan: interface = "slcan" | "socketcan" | "virtual", channel = "...", bitrate = 1000000
+    timeout_ms = 20                 # per transaction
+    retries = 2
+
+    [ft_sensor]
+    kind = "ft300"                  # or "dynpick"
+    port = "/dev/ttyUSB1"
+    baud = 19200
+
+Joints map to servo ids through the robot description (``servo_id``) and the calibration file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from robot_runtime.config import Table, load_toml, resolve
+
+SERVO_BUS_KINDS = ("dynamixel", "mitcan")
+FT_KINDS = ("ft300", "dynpick")
+CAN_INTERFACES = ("slcan", "socketcan", "virtual", "pcan", "kvaser", "serial")
+
+
+@dataclass(frozen=True, slots=True)
+class ServoBusConfig:
+    """A servo bus: ``kind``; serial ``port`` (URL) and ``baud`` for Dynamixel; CAN
+    ``interface``, ``channel`` and ``bitrate`` for MIT actuators; per-transaction timeout (ms)
+    and bounded retries."""
+
+    kind: str
+    port: str
+    baud: int
+    interface: str
+    channel: str
+    bitrate: int
+    timeout_ms: float
+    retries: int
+
+
+@dataclass(frozen=True, slots=True)
+class FtSensorConfig:
+    """The bar's F/T sensor: ``kind``, serial ``port`` (URL) and ``baud``."""
+
+    kind: str
+    port: str
+    baud: int
+
+
+@dataclass(frozen=True, slots=True)
+class HardwareConfig:
+    """A body's hardware: one servo bus and one F/T sensor."""
+
+    name: str
+    source: str
+    servo_bus: ServoBusConfig
+    ft_sensor: FtSensorConfig
+
+    def with_ports(
+        self,
+        servo_port: str | None = None,
+        can_channel: str | None = None,
+        ft_port: str | None = None,
+    ) -> HardwareConfig:
+        """A copy with other port paths or CAN channel (e.g. an emulator's ptys)."""
+        bus = self.servo_bus
+        if servo_port is not None:
+            bus = replace(bus, port=servo_port)
+        if can_channel is not None:
+            bus = replace(bus, channel=can_channel)
+        ft = self.ft_sensor if ft_port is None else replace(self.ft_sensor, port=ft_port)
+        return replace(self, servo_bus=bus, ft_sensor=ft)
+
+
+def load_hardware(name_or_path: str) -> HardwareConfig:
+    """Load ``configs/hardware/NAME.toml`` (or a path).
+
+    Raises:
+        ConfigError: missing, malformed or invalid; the message names file, key and value.
+    """
+    path = resolve("hardware", name_or_path)
+    return parse_hardware(load_toml(path), str(path))
+
+
+def parse_hardware(root: Table, source: str) -> HardwareConfig:
+    """Build a :class:`HardwareConfig` from a parsed TOML table."""
+    hw = root.table("hardware", required=False)
+    hw.text("summary", "")
+    sb = root.table("servo_bus")
+    kind = sb.text("kind", choices=SERVO_BUS_KINDS)
+    if kind == "dynamixel":
+        port = sb.text("port")
+        baud = sb.integer("baud", 1_000_000, lo=9600)
+        interface = channel = ""
+        bitrate = 0
+    else:
+        port = ""
+        baud = 0
+        interface = sb.text("interface", choices=CAN_INTERFACES)
+        channel = sb.text("channel")
+        bitrate = sb.integer("bitrate", 1_000_000, lo=10_000)
+    timeout = sb.number("timeout_ms", 20.0, positive=True, hi=10_000.0)
+    retries = sb.integer("retries", 2, lo=0)
+    ft = root.table("ft_sensor")
+    ft_kind = ft.text("kind", choices=FT_KINDS)
+    ft_port = ft.text("port")
+    ft_baud = ft.integer("baud", 19200 if ft_kind == "ft300" else 921600, lo=9600)
+    root.finish()
+    name = source.rsplit("/", 1)[-1].removesuffix(".toml")
+    return HardwareConfig(
+        name=name,
+        source=source,
+        servo_bus=ServoBusConfig(kind, port, baud, interface, channel, bitrate, timeout, retries),
+        ft_sensor=FtSensorConfig(ft_kind, ft_port, ft_baud),
+    )

@@ -1,0 +1,88 @@
+"""Fault specifications for the emulated robot: ``robot-runtime emulate --fault SPEC``.
+
+Grammar (one fault per ``--fault``; times in seconds of simulated time from the start)::
+
+    SPEC    := KIND [":" TARGET] ["@" TIME]
+    KIND    := "overheat" | "overload" | "drop" | "late" | "missing" | "crc"
+             | "ft_stop" | "bus_gone"
+    TARGET  := JOINT            (e.g. J3)            for overheat, overload, drop, late, missing
+             | RATE "%"         (e.g. 1%)            for crc
+    TIME    := a number >= 0    (e.g. 5, 2.5)
+
+Examples: ``overheat:J3@5`` (J3 overheats and latches at 5 s), ``overload:J7@3``, ``drop:J7@3``
+(J7 stops answering from 3 s: a servo dropping off the bus), ``late:J2@1`` (J2's replies come
+late from 1 s), ``missing:J9`` (J9 never answers), ``crc:1%`` (1 % of replies have a corrupted
+CRC), ``ft_stop@8`` (the F/T sensor stops streaming at 8 s), ``bus_gone@10`` (the servo bus
+disappears at 10 s).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+from robot_runtime.errors import ConfigError
+
+JOINT_FAULTS = ("overheat", "overload", "drop", "late", "missing")
+KINDS = (*JOINT_FAULTS, "crc", "ft_stop", "bus_gone")
+_SPEC = re.compile(r"^(?P<kind>[a-z_]+)(?::(?P<target>[^@]+))?(?:@(?P<time>[^@]+))?$")
+
+
+@dataclass(frozen=True, slots=True)
+class FaultSpec:
+    """One injected fault: its kind, the joint it hits (or ``None``), the corruption rate
+    (0..1, ``crc`` only) and the simulated time it starts (s)."""
+
+    kind: str
+    joint: str | None = None
+    rate: float = 0.0
+    at_s: float = 0.0
+
+
+def parse_fault(spec: str, joints: tuple[str, ...]) -> FaultSpec:
+    """Parse one ``--fault`` argument.
+
+    Raises:
+        ConfigError: the spec does not follow the grammar, names an unknown kind or joint, or
+            has a bad rate or time; the message quotes the spec and says what was expected.
+    """
+
+    def bad(reason: str) -> ConfigError:
+        return ConfigError("--fault", "", spec, reason)
+
+    m = _SPEC.match(spec.strip())
+    if m is None:
+        raise bad("expected KIND[:TARGET][@TIME], e.g. overheat:J3@5, crc:1%, ft_stop@8")
+    kind, target, time_text = m.group("kind"), m.group("target"), m.group("time")
+    if kind not in KINDS:
+        raise bad(f"unknown fault kind {kind!r}; known: {', '.join(KINDS)}")
+    at = 0.0
+    if time_text is not None:
+        try:
+            at = float(time_text)
+        except ValueError:
+            raise bad(
+                f"the time after '@' must be a number of seconds, got {time_text!r}"
+            ) from None
+        if not math.isfinite(at) or at < 0.0:
+            raise bad(f"the time must be >= 0 s, got {time_text!r}")
+    if kind in JOINT_FAULTS:
+        if target is None:
+            raise bad(f"{kind} needs a joint, e.g. {kind}:J3@5")
+        if target not in joints:
+            raise bad(f"unknown joint {target!r}; the robot has {', '.join(joints)}")
+        return FaultSpec(kind, joint=target, at_s=at)
+    if kind == "crc":
+        if target is None or not target.endswith("%"):
+            raise bad("crc needs a rate in percent, e.g. crc:1%")
+        try:
+            rate = float(target[:-1]) / 100.0
+        except ValueError:
+            raise bad(f"not a percentage: {target!r}") from None
+        if not 0.0 < rate <= 1.0:
+            raise bad(f"the rate must be in (0, 100] %, got {target!r}")
+        return FaultSpec(kind, rate=rate, at_s=at)
+    if target is not None:
+        raise bad(f"{kind} takes no target, only a time: {kind}@8")
+    return FaultSpec(kind, at_s=at)
