@@ -247,32 +247,101 @@ def run_closed_loop(
     trace = np.full((n, len(cols)), math.nan)
     q_req = np.zeros(n_j)
     truth = TruthSample()
+    dt = control_dt_s
+
+    t_start = plant.time_s
+    try:
+        body.configure(t_start)
+        body.enable(t_start)
+        # tare with the bar unloaded while the servos hold the standing pose
+        for _ in range(tare_samples):
+            est.add_tare_sample(body.read(plant.time_s))
+            body.write(body.safety.last_sent, dt)
+            plant.advance(dt)
+        est.tare()
+    except (ControlError, HalError) as exc:
+        # bring-up failed: whatever was enabled goes off, and the run reports why
+        body.estop(plant.time_s - t_start, f"bring-up failed: {exc}")
+        events = [(e.t, e.event, e.reason) for e in body.events]
+        return LoopResult(cols, trace[:0], [], f"bring-up: {exc}", None, None, 0.0, 0, events)
+    t0 = plant.time_s
+    # Eq. 1 holds the tip where it starts (no task here); Eq. 2 ignores it
+    red_x, red_z = ctrl.re[0] + ctrl.anchor_x, ctrl.re[1]
+    wall0 = time.perf_counter()
+    try:
+        k, fault, fell, fall_t, overruns, held = _loop(
+            ctrl,
+            wb,
+            est,
+            body,
+            plant,
+            trace,
+            q_req,
+            truth,
+            n,
+            dt,
+            t0,
+            i_tick,
+            n_j,
+            ft_timeout_s,
+            red_x,
+            red_z,
+            realtime,
+            progress,
+        )
+    except BaseException:
+        body.estop(plant.time_s - t0, "the loop stopped on an unexpected error")
+        raise
+    wall = time.perf_counter() - wall0
+    if (fault is None and fell is None) or held:
+        body.disable(plant.time_s - t0, "end of run" if not held else "end of run after a hold")
+    events = [(e.t, e.event, e.reason) for e in body.events]
+    return LoopResult(
+        cols,
+        trace[:k],
+        list(ctrl.steps),
+        fault,
+        fell,
+        fall_t,
+        wall,
+        overruns,
+        events,
+        ctrl.reach_limited_ticks,
+    )
+
+
+def _loop(
+    ctrl: PaperController,
+    wb: WholeBodyMap,
+    est: BarForceEstimator,
+    body: Body,
+    plant: Plant,
+    trace: FloatArray,
+    q_req: FloatArray,
+    truth: TruthSample,
+    n: int,
+    dt: float,
+    t0: float,
+    i_tick: int,
+    n_j: int,
+    ft_timeout_s: float,
+    red_x: float,
+    red_z: float,
+    realtime: bool,
+    progress: Callable[[float], None] | None,
+) -> tuple[int, str | None, str | None, float | None, int, bool]:
+    """The ticks of :func:`run_closed_loop`; returns (ticks run, fault, fall, fall time,
+    overruns, held)."""
     fault: str | None = None
     fell: str | None = None
     fall_t: float | None = None
     overruns = 0
-    dt = control_dt_s
-
-    t_start = plant.time_s
-    body.configure(t_start)
-    body.enable(t_start)
-    # tare with the bar unloaded while the servos hold the standing pose
-    for _ in range(tare_samples):
-        est.add_tare_sample(body.read(plant.time_s))
-        body.write(body.safety.last_sent, dt)
-        plant.advance(dt)
-    est.tare()
-    t0 = plant.time_s
-    # Eq. 1 holds the tip where it starts (no task here); Eq. 2 ignores it
-    red_x, red_z = ctrl.re[0] + ctrl.anchor_x, ctrl.re[1]
     last_stamp, last_fresh = math.nan, 0.0
     held = False
     every = max(1, n // 20)
-    wall0 = time.perf_counter()
-    deadline = wall0
-    last_wall = wall0
-    k = 0
     perf = time.perf_counter_ns
+    deadline = last_wall = time.perf_counter()
+    k = 0
     for k in range(n):
         t = plant.time_s - t0
         tick0 = perf()
@@ -349,19 +418,4 @@ def run_closed_loop(
             progress(k / n)
     else:
         k = n
-    wall = time.perf_counter() - wall0
-    if (fault is None and fell is None) or held:
-        body.disable(plant.time_s - t0, "end of run" if not held else "end of run after a hold")
-    events = [(e.t, e.event, e.reason) for e in body.events]
-    return LoopResult(
-        cols,
-        trace[:k],
-        list(ctrl.steps),
-        fault,
-        fell,
-        fall_t,
-        wall,
-        overruns,
-        events,
-        ctrl.reach_limited_ticks,
-    )
+    return k, fault, fell, fall_t, overruns, held

@@ -438,7 +438,7 @@ def test_ft_sensor_that_stops_streaming_stops_the_loop() -> None:
     assert last_t < stop_s - TARE_S + 0.05 + 2 * DT, last_t
     assert len(result.trace) < round(duration / DT)
     names = event_names(result)
-    assert "hold" in names or "estop" in names or "torque_off" in names, result.events
+    assert "hold" in names or "estop" in names, result.events
     assert sim.bus.state is not Lifecycle.ACTIVE
     assert not sim.bus.torque_enabled.any()
 
