@@ -64,21 +64,27 @@ def full_trace(
     return cols, np.column_stack([result.trace, zmp_dyn, margin])
 
 
-def write_trace(out: Path, result: RunResult, zmp_dyn: NDArray[np.float64], fmt: str) -> Path:
-    """Write the per-tick trace as ``trace.npz`` (one array per column) or ``trace.csv``."""
-    cols, data = full_trace(result, zmp_dyn)
+def write_table(out: Path, columns: tuple[str, ...], data: NDArray[np.float64], fmt: str) -> Path:
+    """Write a per-tick table as ``trace.npz`` (one array per column) or ``trace.csv``
+    (header row, ``%.9g``), atomically."""
     if fmt == "csv":
         path = out / "trace.csv"
         tmp = path.with_name(path.name + ".tmp")
-        np.savetxt(tmp, data, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
+        np.savetxt(tmp, data, delimiter=",", header=",".join(columns), comments="", fmt="%.9g")
         os.replace(tmp, path)
         return path
     path = out / "trace.npz"
     tmp = path.with_name("trace.tmp.npz")
-    arrays: dict[str, Any] = {c: data[:, i] for i, c in enumerate(cols)}
+    arrays: dict[str, Any] = {c: data[:, i] for i, c in enumerate(columns)}
     np.savez_compressed(tmp, allow_pickle=False, **arrays)
     os.replace(tmp, path)
     return path
+
+
+def write_trace(out: Path, result: RunResult, zmp_dyn: NDArray[np.float64], fmt: str) -> Path:
+    """Write the paper run's trace (with the post-processed columns) by :func:`write_table`."""
+    cols, data = full_trace(result, zmp_dyn)
+    return write_table(out, cols, data, fmt)
 
 
 def _shade_steps(ax: Any, t: NDArray[np.float64], phase: NDArray[np.float64]) -> None:

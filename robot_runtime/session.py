@@ -175,28 +175,10 @@ def summarise_session(
 
 
 def write_session_trace(out: Path, result: LoopResult, fmt: str) -> Path:
-    """Write the closed-loop trace as ``trace.npz`` (one array per column) or ``trace.csv``."""
-    import os
+    """Write the closed-loop trace as ``trace.npz`` or ``trace.csv``."""
+    from robot_runtime.report import write_table
 
-    if fmt == "csv":
-        path = out / "trace.csv"
-        tmp = path.with_name(path.name + ".tmp")
-        np.savetxt(
-            tmp,
-            result.trace,
-            delimiter=",",
-            header=",".join(result.columns),
-            comments="",
-            fmt="%.9g",
-        )
-        os.replace(tmp, path)
-        return path
-    path = out / "trace.npz"
-    tmp = path.with_name("trace.tmp.npz")
-    arrays: dict[str, Any] = {c: result.trace[:, i] for i, c in enumerate(result.columns)}
-    np.savez_compressed(tmp, allow_pickle=False, **arrays)
-    os.replace(tmp, path)
-    return path
+    return write_table(out, result.columns, result.trace, fmt)
 
 
 def text_summary(summary: dict[str, Any]) -> str:
