@@ -166,10 +166,8 @@ class PaperController:
         self.feet[1 - fore_leg] = -p.stance_length
         self.phase = DOUBLE_SUPPORT
         self._ds_since = -math.inf
-        self._t_prev = math.nan
         # step state
         self._t0 = 0.0
-        self._dir = 0
         self._support = -1
         self._swing = -1
         self._x0 = self._x1 = 0.0
@@ -548,7 +546,6 @@ class PaperController:
         rs[1] += vs[1] * dt
         if self._reach is not None:
             self._limit_reach()
-        self._t_prev = t
         return out
 
     def _limit_reach(self) -> None:
@@ -642,7 +639,6 @@ class PaperController:
     def _start_step(self, t: float, direction: int, support: int, swing: int) -> None:
         m = self.model
         self._t0 = t
-        self._dir = direction
         self._support = support
         self._swing = swing
         self._x0 = self.feet[swing]
