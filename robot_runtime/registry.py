@@ -15,7 +15,49 @@ from robot_runtime.errors import ConfigError
 #: name -> (module, factory)
 BODY_BACKENDS: dict[str, tuple[str, str, str]] = {
     "sim": ("sim_backend.backend", "make_sim", "SimOptions"),
+    "emulated": ("sim_backend.emulated", "start_emulated", "EmulatedOptions"),
 }
+
+
+#: hardware config ``kind`` -> (module, factory): ``f(config, description, calibration)``
+SERVO_BUSES: dict[str, tuple[str, str]] = {
+    "dynamixel": ("drivers.factories", "open_dynamixel_bus"),
+    "mitcan": ("drivers.factories", "open_mitcan_bus"),
+}
+#: hardware config ``kind`` -> (module, factory): ``f(config, calibration)``
+FT_SENSORS: dict[str, tuple[str, str]] = {
+    "ft300": ("drivers.factories", "open_ft300_sensor"),
+    "dynpick": ("drivers.factories", "open_dynpick_sensor"),
+}
+
+
+def servo_bus_driver(kind: str) -> Callable[..., Any]:
+    """The factory of the servo-bus driver for hardware ``kind`` (errors as
+    :func:`body_backend`)."""
+    return _import("servo bus", SERVO_BUSES, kind)
+
+
+def ft_sensor_driver(kind: str) -> Callable[..., Any]:
+    """The factory of the F/T-sensor driver for hardware ``kind``."""
+    return _import("F/T sensor", FT_SENSORS, kind)
+
+
+def _import(what: str, table: dict[str, tuple[str, str]], name: str) -> Callable[..., Any]:
+    try:
+        module_name, attr = table[name]
+    except KeyError:
+        known = ", ".join(sorted(table))
+        raise ConfigError(f"<{what}>", "", name, f"unknown {what} kind; known: {known}") from None
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ConfigError(
+            f"<{what}>", "", name, f"driver module {module_name} failed to import: {exc}"
+        ) from exc
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise ConfigError(f"<{what}>", "", name, f"{module_name} has no factory {attr}()")
+    return factory  # type: ignore[no-any-return]
 
 
 def body_backend(name: str) -> Callable[..., Any]:

@@ -17,9 +17,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robot_runtime.analysis import least_squares_slope, min_mean
+from robot_runtime.body import Body
 from robot_runtime.control.params import ControllerParams
 from robot_runtime.description import RobotDescription
-from robot_runtime.loop import SUPPORT_CODES, LoopResult
+from robot_runtime.hardware import HardwareConfig
+from robot_runtime.loop import SUPPORT_CODES, LoopResult, SensorMount
 
 FloatArray = NDArray[np.float64]
 #: Trace columns that hold wall-clock measurements: left out of ``trace_sha256``.
@@ -261,3 +263,78 @@ def run_sim_session(
         realtime=realtime,
         progress=progress,
     )
+
+
+def make_hardware_body(
+    description: RobotDescription, hardware: HardwareConfig, calibration: object | None = None
+) -> Body:
+    """A :class:`Body` of real drivers, chosen by the hardware config's kinds (registry), with
+    the safety stage of the description's limits.  Nothing is opened until
+    :meth:`Body.configure`."""
+    from robot_runtime.registry import ft_sensor_driver, servo_bus_driver
+    from robot_runtime.safety import SafetyLimits, SafetyStage
+
+    bus = servo_bus_driver(hardware.servo_bus.kind)(hardware.servo_bus, description, calibration)
+    sensor = ft_sensor_driver(hardware.ft_sensor.kind)(hardware.ft_sensor, calibration)
+    return Body(bus, sensor, SafetyStage(SafetyLimits.from_description(description)))
+
+
+def sensor_mount(description: RobotDescription) -> SensorMount:
+    """The bar's F/T sensor rides on the left forearm (``docs/robots.md``)."""
+    names = description.joint_names
+    return SensorMount(
+        names.index(description.joint("shoulder_pitch", "left").name),
+        names.index(description.joint("elbow", "left").name),
+    )
+
+
+def run_emulated_session(
+    description: RobotDescription,
+    params: ControllerParams,
+    hardware: HardwareConfig,
+    operator: object,
+    duration_s: float,
+    control_dt_s: float,
+    *,
+    options: object | None = None,
+    calibration: object | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> LoopResult:
+    """The closed loop through the wires: the emulated robot (MuJoCo behind byte-exact
+    emulators) driven by the real drivers, paced in real time (the emulators pace wire time
+    and the F/T sensor streams in wall time)."""
+    import numpy as np
+
+    from robot_runtime.control.paper import PaperController
+    from robot_runtime.control.whole_body import WholeBodyMap
+    from robot_runtime.loop import run_closed_loop
+    from robot_runtime.model.sagittal import SagittalModel
+    from robot_runtime.registry import body_backend
+
+    controller = PaperController(SagittalModel.from_description(description), params)
+    out = controller.present_output()
+    q0 = np.zeros(len(description.joints))
+    WholeBodyMap(description, controller.model, params.lean_gain).targets(out, q0)
+    hip = (out.pose.hx + controller.anchor_x, out.pose.hz)
+    robot = body_backend("emulated")(
+        description, hardware, operator, control_dt_s, hip, q0, options
+    )
+    try:
+        body = make_hardware_body(description, robot.hardware_for_drivers(), calibration)
+        try:
+            return run_closed_loop(
+                description,
+                params,
+                body,
+                robot.plant,
+                sensor_mount(description),
+                duration_s,
+                control_dt_s,
+                controller=controller,
+                realtime=True,
+                progress=progress,
+            )
+        finally:
+            body.close()
+    finally:
+        robot.close()

@@ -11,6 +11,7 @@ internal force).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import mujoco
@@ -55,12 +56,31 @@ class SimOptions:
 
 class SimPlant:
     """Time for the loop (:class:`robot_runtime.loop.Plant`): physics substeps with the operator's
-    push applied at every substep, and the simulator's ground truth."""
+    push (held over each control period), and the simulator's ground truth.
+
+    Args:
+        world: the simulated world.
+        index: its names resolved.
+        operator: the push on the bar.
+        control_dt_s: the control period (a whole number of physics steps).
+        stepper: advances the physics by n steps (default ``world.step``; the emulated robot
+            passes its servo emulator's step, which also runs the servos' loops under its lock).
+        hooks: called at every control period with the plant's time (s), before stepping
+            (scheduled fault injection).
+    """
 
     def __init__(
-        self, world: SimWorld, index: ModelIndex, operator: OperatorProfile, control_dt_s: float
+        self,
+        world: SimWorld,
+        index: ModelIndex,
+        operator: OperatorProfile,
+        control_dt_s: float,
+        stepper: Callable[[int], None] | None = None,
+        hooks: Sequence[Callable[[float], None]] = (),
     ) -> None:
         self.world = world
+        self._step = stepper if stepper is not None else world.step
+        self.hooks = list(hooks)
         self.index = index
         self.operator = operator
         ratio = control_dt_s / world.timestep_s
@@ -88,17 +108,20 @@ class SimPlant:
         return self.world.time_s
 
     def advance(self, dt: float) -> None:
-        """Step the physics through one control period, pushing the bar at every substep."""
+        """Step the physics through one control period with the operator's push on the bar."""
         world = self.world
+        for hook in self.hooks:
+            hook(world.time_s - self._t0)
         # The operator holds the handle on the sensor's tool side: the push goes on the sensor
         # body, at its centre of mass (its centre), so all of it passes through the sensor.
+        # The push is held over the control period (it changes smoothly: every start, stop and
+        # sign change of an operator profile is a ramp of 0.1 s or more).
         xfrc = world.data.xfrc_applied[self.index.push_body]
-        for _ in range(self.substeps):
-            f = self.operator.force_at(world.time_s - self._t0)
-            self.push[:] = f
-            xfrc[:3] = f
-            xfrc[3:] = 0.0
-            world.step(1)
+        f = self.operator.force_at(world.time_s - self._t0)
+        self.push[:] = f
+        xfrc[:3] = f
+        xfrc[3:] = 0.0
+        self._step(self.substeps)
 
     def _bar_internal(self) -> float:
         """Shear between the hands through the bar (N): the part of the weld's force that the

@@ -1,0 +1,301 @@
+"""The emulated robot: the MuJoCo sim behind byte-exact device emulators, for the real drivers.
+
+:class:`EmulatedRobot` builds the world from the robot description, places the robot, and
+starts the emulators a hardware config asks for: a Dynamixel chain on a pty or MIT actuators
+on a python-can channel (``virtual`` in one process; :meth:`EmulatedRobot.serve_slcan` bridges it
+to a pty for another process), and an FT 300 or DynPick on a pty.  :attr:`EmulatedRobot.plant`
+steps the physics (through the servo emulator, which runs the servos' own loops) with the
+operator's push and the scheduled faults (:mod:`sim_backend.faults`).  :meth:`EmulatedRobot.ports`
+is what ``robot-runtime emulate`` prints for the drivers to connect to.
+
+This module never imports ``drivers``: the emulators have their own codecs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import os
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robot_runtime.description import RobotDescription
+from robot_runtime.hardware import HardwareConfig
+from sim_backend.backend import SimPlant, place
+from sim_backend.emulators.dynamixel import DynamixelEmulator
+from sim_backend.emulators.dynpick import DynPickEmulator
+from sim_backend.emulators.ft300 import Ft300Emulator
+from sim_backend.emulators.mitcan import MitCanEmulator
+from sim_backend.faults import FaultSpec
+from sim_backend.mjcf import build_model
+from sim_backend.model import ModelIndex
+from sim_backend.operator import OperatorProfile
+from sim_backend.world import SimWorld
+
+FloatArray = NDArray[np.float64]
+_channels = itertools.count()
+
+
+@dataclass(frozen=True, slots=True)
+class EmulatedOptions:
+    """Options of the emulated robot: physics step (s), seed of the random faults, whether the
+    emulators pace wire time, the faults to inject, and the factory Return Delay Time the
+    Dynamixel servos start with (2 µs units; the driver sets it to 0 at configure)."""
+
+    physics_dt_s: float = 0.001
+    seed: int = 0
+    pacing: bool = True
+    faults: tuple[FaultSpec, ...] = ()
+    return_delay_time: int = 250
+    max_tilt_deg: float = 45.0
+
+
+@dataclass(slots=True)
+class _Pending:
+    at_s: float
+    action: Any
+    done: bool = False
+
+
+@dataclass(slots=True)
+class EmulatedRobot:
+    """A running emulated robot (see the module docstring); close it with :meth:`close`."""
+
+    description: RobotDescription
+    hardware: HardwareConfig
+    world: SimWorld
+    index: ModelIndex
+    plant: SimPlant
+    servo_emulator: DynamixelEmulator | MitCanEmulator
+    ft_emulator: Ft300Emulator | DynPickEmulator
+    can_channel: str = ""
+    _pending: list[_Pending] = field(default_factory=list)
+    _slcan: Any = None
+
+    def ports(self) -> dict[str, Any]:
+        """Where the drivers connect: the JSON line ``robot-runtime emulate`` prints."""
+        out: dict[str, Any] = {
+            "robot": self.description.name,
+            "hardware": self.hardware.name,
+            "pid": os.getpid(),
+        }
+        if isinstance(self.servo_emulator, DynamixelEmulator):
+            out["servo_bus"] = {
+                "kind": "dynamixel",
+                "port": self.servo_emulator.port,
+                "baud": self.hardware.servo_bus.baud,
+            }
+        else:
+            out["servo_bus"] = {
+                "kind": "mitcan",
+                "interface": "virtual",
+                "channel": self.can_channel,
+            }
+            if self._slcan is not None:
+                out["servo_bus"].update(interface="slcan", channel=self._slcan.path)
+        out["ft_sensor"] = {
+            "kind": self.hardware.ft_sensor.kind,
+            "port": self.ft_emulator.port,
+            "baud": self.hardware.ft_sensor.baud,
+        }
+        return out
+
+    def hardware_for_drivers(self) -> HardwareConfig:
+        """The hardware config with the emulator's ports in place of the real ones."""
+        if isinstance(self.servo_emulator, DynamixelEmulator):
+            return self.hardware.with_ports(
+                servo_port=self.servo_emulator.port, ft_port=self.ft_emulator.port
+            )
+        from dataclasses import replace
+
+        hw = self.hardware.with_ports(can_channel=self.can_channel, ft_port=self.ft_emulator.port)
+        return replace(hw, servo_bus=replace(hw.servo_bus, interface="virtual"))
+
+    def serve_slcan(self) -> str:
+        """Bridge the MIT emulator's channel to an SLCAN pty (for a driver in another
+        process); returns the pty path."""
+        from sim_backend.emulators.slcan import SlcanEndpoint
+
+        if self._slcan is None:
+            self._slcan = SlcanEndpoint("virtual", self.can_channel).start()
+        return str(self._slcan.path)
+
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[None]:
+        """Hold every emulator's lock (while touching the world from outside)."""
+        with self.servo_emulator.lock, self.ft_emulator.lock:
+            yield
+
+    def _step(self, n: int) -> None:
+        with self.ft_emulator.lock:
+            self.servo_emulator.step(n)
+
+    def _run_faults(self, t: float) -> None:
+        for p in self._pending:
+            if not p.done and t >= p.at_s:
+                p.done = True
+                p.action()
+
+    def close(self) -> None:
+        """Stop every emulator (idempotent)."""
+        if self._slcan is not None:
+            self._slcan.close()
+            self._slcan = None
+        self.ft_emulator.close()
+        if isinstance(self.servo_emulator, DynamixelEmulator):
+            self.servo_emulator.close()
+        else:
+            self.servo_emulator.stop()
+
+
+def start_emulated(
+    description: RobotDescription,
+    hardware: HardwareConfig,
+    operator: OperatorProfile,
+    control_dt_s: float,
+    hip_xz: tuple[float, float],
+    q0: FloatArray,
+    options: EmulatedOptions | None = None,
+) -> EmulatedRobot:
+    """Build the world in pose ``q0`` (rad, description order; hip axis middle at ``hip_xz``),
+    start the emulators of ``hardware``, and schedule ``options.faults``.
+
+    Raises:
+        ValueError: an emulator refused its settings (the message says which).
+    """
+    opts = options or EmulatedOptions()
+    model = build_model(description, timestep_s=opts.physics_dt_s)
+    index = ModelIndex.from_model(model, description)
+    world = SimWorld(model, max_tilt_deg=opts.max_tilt_deg)
+    place(world, index, hip_xz[0], hip_xz[1], q0)
+    rng = np.random.default_rng(opts.seed)
+    crc = max((f.rate for f in opts.faults if f.kind == "crc"), default=0.0)
+    sb = hardware.servo_bus
+    servo: DynamixelEmulator | MitCanEmulator
+    channel = ""
+    if sb.kind == "dynamixel":
+        servo = DynamixelEmulator(
+            world,
+            description,
+            baud=sb.baud,
+            pacing=opts.pacing,
+            return_delay_time=opts.return_delay_time,
+            rng=rng,
+        )
+    else:
+        channel = f"emulated-mitcan-{os.getpid()}-{next(_channels)}"
+        servo = MitCanEmulator(
+            world,
+            description,
+            interface="virtual",
+            channel=channel,
+            bitrate=sb.bitrate if opts.pacing else None,
+            rng=rng,
+        )
+    fs = hardware.ft_sensor
+    ft_stop = next((f.at_s for f in opts.faults if f.kind == "ft_stop"), None)
+    ft: Ft300Emulator | DynPickEmulator
+    if fs.kind == "ft300":
+        ft = Ft300Emulator(
+            world,
+            baud=fs.baud,
+            crc_error_rate=crc,
+            rng=rng if crc else None,
+            stream_stops_after_s=ft_stop,
+        )
+    else:
+        ft = DynPickEmulator(
+            world,
+            baud=fs.baud,
+            garble_rate=crc,
+            rng=rng if crc else None,
+            records_stop_after_s=ft_stop,
+        )
+    robot = EmulatedRobot(
+        description,
+        hardware,
+        world,
+        index,
+        SimPlant(world, index, operator, control_dt_s),
+        servo,
+        ft,
+        channel,
+    )
+    robot.plant = SimPlant(
+        world, index, operator, control_dt_s, stepper=robot._step, hooks=[robot._run_faults]
+    )
+    _schedule_faults(robot, opts.faults)
+    servo.start()
+    ft.start()
+    return robot
+
+
+def _schedule_faults(robot: EmulatedRobot, faults: tuple[FaultSpec, ...]) -> None:
+    servo = robot.servo_emulator
+    ids = {j.name: j.servo_id for j in robot.description.joints}
+    for f in faults:
+        if f.kind in ("overheat", "overload"):
+            assert f.joint is not None
+            if isinstance(servo, DynamixelEmulator):
+                servo.schedule_fault(f.joint, f.kind, f.at_s)
+            else:
+                joint = f.joint
+                hit = servo.inject_overheat if f.kind == "overheat" else servo.inject_overload
+                robot._pending.append(_Pending(f.at_s, lambda j=joint, h=hit: h(j)))
+        elif f.kind in ("drop", "missing"):
+            assert f.joint is not None
+            joint = f.joint
+            if isinstance(servo, DynamixelEmulator):
+                sid = ids[joint]
+                assert sid is not None
+                robot._pending.append(_Pending(f.at_s, lambda s=sid: servo.remove_servo(s)))
+            else:
+                robot._pending.append(_Pending(f.at_s, lambda j=joint: servo.set_missing(j, True)))
+            if f.kind == "missing":
+                robot._pending[-1].action()
+                robot._pending[-1].done = True
+        elif f.kind == "late":
+            assert f.joint is not None
+            if isinstance(servo, DynamixelEmulator):
+                robot._pending.append(_Pending(f.at_s, lambda: servo.delay_next(10**9, 0.004)))
+            else:
+                joint = f.joint
+                robot._pending.append(_Pending(f.at_s, lambda j=joint: servo.set_late(j, 0.004)))
+        elif f.kind == "crc":
+            if isinstance(servo, DynamixelEmulator):
+                rate = f.rate
+                robot._pending.append(_Pending(f.at_s, lambda r=rate: servo.set_crc_error_rate(r)))
+            else:
+                rate = f.rate
+                robot._pending.append(
+                    _Pending(f.at_s, lambda r=rate: servo.set_fault_rates(corrupt=r))
+                )
+        elif f.kind == "bus_gone":
+            if isinstance(servo, DynamixelEmulator):
+                robot._pending.append(_Pending(f.at_s, servo.close_port))
+            else:
+                robot._pending.append(_Pending(f.at_s, servo.bus_gone))
+        elif f.kind == "ft_stop":
+            ft = robot.ft_emulator
+            stop = ft.inject_stream_stop if isinstance(ft, Ft300Emulator) else ft.inject_silence
+            robot._pending.append(_Pending(f.at_s, stop))
+
+
+def wait_forever(stop: threading.Event, robot: EmulatedRobot, period_s: float) -> None:
+    """Step the emulated robot in real time until ``stop`` is set (``robot-runtime emulate``)."""
+    import time
+
+    next_t = time.perf_counter()
+    while not stop.is_set():
+        robot.plant.advance(period_s)
+        next_t += period_s
+        delay = next_t - time.perf_counter()
+        if delay > 0:
+            stop.wait(delay)
+        else:
+            next_t = time.perf_counter()
