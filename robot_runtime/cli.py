@@ -91,6 +91,51 @@ def _parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
+    emu = sub.add_parser(
+        "emulate",
+        help="stand up the emulated robot: MuJoCo behind byte-exact device emulators",
+        description="Start the emulated robot (the physics sim behind byte-exact emulators of "
+        "the devices in --hardware), print one JSON line with its serial ports and CAN "
+        "channels, and run in real time until SIGINT or SIGTERM.",
+    )
+    emu.add_argument("--robot", default="small14", help="robot name or TOML path")
+    emu.add_argument("--hardware", required=True, help="hardware config name or TOML path")
+    emu.add_argument("--scenario", help="a physics-sim scenario whose operator pushes the bar")
+    emu.add_argument(
+        "--controller",
+        help="controller whose initial pose the robot starts in "
+        "(default: the scenario's, else small14)",
+    )
+    emu.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="inject a fault, e.g. overheat:J3@5, crc:1%%, drop:J7@3, ft_stop@8, "
+        "bus_gone@10 (repeatable; grammar in docs/emulators.md)",
+    )
+    emu.add_argument("--seed", type=_seed, default=0, help="seed of the random faults")
+    emu.add_argument("--ports-file", type=Path, help="also write the JSON line to this file")
+    emu.add_argument(
+        "--duration",
+        type=_duration,
+        metavar="S",
+        help="stop by itself after S seconds (default: run until a signal)",
+    )
+
+    scan = sub.add_parser("scan", help="list the servos on a serial port or a CAN channel")
+    where = scan.add_mutually_exclusive_group(required=True)
+    where.add_argument("--port", help="serial port URL of a Dynamixel bus")
+    where.add_argument(
+        "--can",
+        metavar="INTERFACE:CHANNEL",
+        help="python-can interface and channel of MIT actuators, e.g. slcan:/dev/ttyACM0",
+    )
+    rate = scan.add_mutually_exclusive_group()
+    rate.add_argument("--baud", type=int, default=1_000_000, help="Dynamixel baud rate")
+    rate.add_argument("--all-bauds", action="store_true", help="try every Dynamixel baud rate")
+    scan.add_argument("--ids", default="1-32", help="ids to probe, e.g. 1-14 (MIT CAN)")
+
     sub.add_parser("configs", help="list the robots, controllers and scenarios found")
     return parser
 
@@ -194,8 +239,132 @@ def _run_session(
     return EXIT_FAULT if summary["status"] != "ok" else EXIT_OK
 
 
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    import json
+    import signal
+    import threading
+
+    import numpy as np
+
+    from robot_runtime.config import Table
+    from robot_runtime.control.paper import PaperController
+    from robot_runtime.control.params import load_params
+    from robot_runtime.control.whole_body import WholeBodyMap
+    from robot_runtime.description import load_description
+    from robot_runtime.hardware import load_hardware
+    from robot_runtime.model.sagittal import SagittalModel
+    from robot_runtime.scenario import load_scenario
+    from sim_backend.emulated import EmulatedOptions, start_emulated, wait_forever
+    from sim_backend.faults import parse_fault
+    from sim_backend.operator import OperatorProfile, parse_operator
+
+    description = load_description(args.robot)
+    hardware = load_hardware(args.hardware)
+    faults = tuple(parse_fault(f, description.joint_names) for f in args.fault)
+    controller_name = args.controller or "small14"
+    operator = OperatorProfile()
+    dt = 0.005
+    physics_dt = 0.001
+    if args.scenario:
+        sc = load_scenario(args.scenario)
+        controller_name = args.controller or sc.controller
+        dt, physics_dt = sc.control_dt_s, sc.physics_dt_s
+        params = load_params(controller_name)
+        operator = parse_operator(
+            sc.operator or Table({}, sc.source, "operator"),
+            seed=args.seed,
+            envelope_n=params.push_envelope_n,
+        )
+    params = load_params(controller_name)
+    controller = PaperController(SagittalModel.from_description(description), params)
+    out = controller.present_output()
+    q0 = np.zeros(len(description.joints))
+    WholeBodyMap(description, controller.model, params.lean_gain).targets(out, q0)
+    robot = start_emulated(
+        description,
+        hardware,
+        operator,
+        dt,
+        (out.pose.hx + controller.anchor_x, out.pose.hz),
+        q0,
+        EmulatedOptions(physics_dt_s=physics_dt, seed=args.seed, faults=faults),
+    )
+    stop = threading.Event()
+    try:
+        if hardware.servo_bus.kind == "mitcan":
+            robot.serve_slcan()
+        line = json.dumps(robot.ports(), sort_keys=True)
+        if args.ports_file is not None:
+            tmp = args.ports_file.with_name(args.ports_file.name + ".tmp")
+            tmp.write_text(line + "\n")
+            tmp.replace(args.ports_file)
+        print(line, flush=True)
+
+        def _stop(signum: int, frame: object) -> None:
+            stop.set()
+
+        signal.signal(signal.SIGINT, _stop)
+        signal.signal(signal.SIGTERM, _stop)
+        if args.duration is not None:
+            threading.Timer(args.duration, stop.set).start()
+        wait_forever(stop, robot, dt)
+    finally:
+        stop.set()
+        robot.close()
+    return EXIT_OK
+
+
+def _id_range(text: str) -> list[int]:
+    ids: list[int] = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        try:
+            lo, hi = int(a), int(b or a)
+        except ValueError:
+            raise ConfigError("--ids", "", text, "expected ids like 1-14 or 1,3,5") from None
+        if not 0 <= lo <= hi <= 2047:
+            raise ConfigError("--ids", "", text, "ids must be 0..2047, low to high")
+        ids.extend(range(lo, hi + 1))
+    return ids
+
+
+def _cmd_scan(args: argparse.Namespace) -> int:
+    if args.port:
+        from drivers.dynamixel.bus import scan
+        from drivers.dynamixel.tables import ALL_BAUD_RATES
+
+        bauds = ALL_BAUD_RATES if args.all_bauds else (args.baud,)
+        found = scan(args.port, bauds)
+        if not found:
+            hint = "" if args.all_bauds else " (try --all-bauds)"
+            print(
+                f"no Dynamixel servo answered on {args.port} at "
+                f"{', '.join(str(b) for b in bauds)} baud{hint}"
+            )
+            return EXIT_FAULT
+        print(f"{'id':>4} {'model':<14} {'number':>6} {'firmware':>8} {'baud':>9}")
+        for f in found:
+            print(f"{f.servo_id:>4} {f.model:<14} {f.model_number:>6} {f.firmware:>8} {f.baud:>9}")
+        return EXIT_OK
+    from drivers.mitcan.bus import probe
+
+    interface, _, channel = args.can.partition(":")
+    if not channel:
+        raise ConfigError(
+            "--can", "", args.can, "expected INTERFACE:CHANNEL, e.g. slcan:/dev/ttyACM0"
+        )
+    answers = probe(interface, channel, _id_range(args.ids))
+    if not answers:
+        print(f"no MIT actuator answered on {interface}:{channel}")
+        return EXIT_FAULT
+    print(f"{'id':>4} {'position rad':>12} {'velocity':>9} {'torque':>7}")
+    for a in answers:
+        print(f"{a.motor_id:>4} {a.position_rad:>12.4f} {a.velocity_radps:>9.3f} {a.torque_nm:>7.3f}")
+    return EXIT_OK
+
+
 def _cmd_configs(args: argparse.Namespace) -> int:
-    for kind in ("robots", "controllers", "scenarios"):
+    for kind in ("robots", "controllers", "scenarios", "hardware"):
         print(f"{kind}: {', '.join(available(kind)) or '(none)'}")
     return EXIT_OK
 
@@ -204,9 +373,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``robot-runtime`` console script; returns the exit status."""
     args = _parser().parse_args(argv)
     try:
-        if args.command == "sim":
-            return _cmd_sim(args)
-        return _cmd_configs(args)
+        commands = {
+            "sim": _cmd_sim,
+            "emulate": _cmd_emulate,
+            "scan": _cmd_scan,
+            "configs": _cmd_configs,
+        }
+        return commands[args.command](args)
     except ConfigError as exc:
         print(f"robot-runtime: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -52,7 +52,7 @@ import numpy as np
 
 from calib.model import CalibrationError, JointCalibration, joint_to_servo, servo_to_joint
 from drivers.mitcan import codec
-from drivers.mitcan.config import MitCanConfig
+from drivers.mitcan.config import MitCanConfig, MitRanges
 from robot_runtime.errors import CommunicationError, DeviceFaultError
 from robot_runtime.hal import FloatArray, JointStates, Lifecycle, ServoBus
 
@@ -469,3 +469,54 @@ class MitCanBus(ServoBus):
         raise DeviceFaultError(
             self.name, f"{what}: {'; '.join(parts)}", joint=self.joint_names[int(bad[0])]
         )
+
+
+def probe(
+    interface: str,
+    channel: str,
+    ids: Iterable[int],
+    *,
+    ranges: MitRanges | None = None,
+    timeout_s: float = 0.02,
+    bitrate: int | None = 1_000_000,
+) -> list[codec.MitReply]:
+    """Find MIT actuators: send each id the *exit motor mode* frame (torque off: safe at
+    bring-up) and collect the state replies, matched by byte 0.
+
+    Raises:
+        CommunicationError: the interface cannot be opened.
+    """
+    from drivers.mitcan.config import PRESETS
+
+    r = ranges if ranges is not None else PRESETS["AK80-9"]
+    wanted = list(ids)
+    by_id = {i: r for i in wanted}
+    kwargs: dict[str, Any] = {}
+    if bitrate is not None and interface not in ("virtual",):
+        kwargs["bitrate"] = bitrate
+    device = f"MIT CAN scan {interface}:{channel}"
+    try:
+        bus = can.Bus(interface=interface, channel=channel, **kwargs)
+    except Exception as exc:  # python-can raises several unrelated types here
+        raise CommunicationError(device, f"cannot open the interface: {exc}") from exc
+    found: dict[int, codec.MitReply] = {}
+    try:
+        for i in wanted:
+            bus.send(
+                can.Message(arbitration_id=i, data=codec.EXIT_MOTOR_MODE, is_extended_id=False)
+            )
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                msg = bus.recv(max(0.0, deadline - time.monotonic()))
+                if msg is None:
+                    break
+                try:
+                    reply = codec.parse_reply(bytes(msg.data), by_id)
+                except codec.FrameError:
+                    continue
+                found[reply.motor_id] = reply
+                if reply.motor_id == i:
+                    break
+    finally:
+        bus.shutdown()
+    return [found[i] for i in sorted(found)]
