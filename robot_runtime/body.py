@@ -137,6 +137,23 @@ class Body:
         self.estopped = False
         self._event(t, "estop_cleared", "operator cleared the e-stop")
 
+    def close_quietly(self, t: float = math.nan) -> list[tuple[float, str, str]]:
+        """:meth:`close`, reporting device errors as events instead of raising (after a
+        fault, when a dead bus cannot confirm torque-off); returns the events it added."""
+        before = len(self.events)
+        for action, what in (
+            (self.bus.deactivate, "torque_off"),
+            (self.bus.close, "close"),
+            (self.sensor.close, "close"),
+        ):
+            try:
+                if action == self.bus.deactivate and self.bus.state is not Lifecycle.ACTIVE:
+                    continue
+                action()
+            except HalError as exc:
+                self._event(t, f"{what}_failed", str(exc))
+        return [(e.t, e.event, e.reason) for e in self.events[before:]]
+
     def close(self) -> None:
         """Torque off if possible, then release both devices."""
         try:

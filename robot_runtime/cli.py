@@ -305,9 +305,14 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 
         signal.signal(signal.SIGINT, _stop)
         signal.signal(signal.SIGTERM, _stop)
+        timer = None
         if args.duration is not None:
-            threading.Timer(args.duration, stop.set).start()
+            timer = threading.Timer(args.duration, stop.set)
+            timer.daemon = True
+            timer.start()
         wait_forever(stop, robot, dt)
+        if timer is not None:
+            timer.cancel()
     finally:
         stop.set()
         robot.close()
@@ -359,7 +364,9 @@ def _cmd_scan(args: argparse.Namespace) -> int:
         return EXIT_FAULT
     print(f"{'id':>4} {'position rad':>12} {'velocity':>9} {'torque':>7}")
     for a in answers:
-        print(f"{a.motor_id:>4} {a.position_rad:>12.4f} {a.velocity_radps:>9.3f} {a.torque_nm:>7.3f}")
+        print(
+            f"{a.motor_id:>4} {a.position_rad:>12.4f} {a.velocity_radps:>9.3f} {a.torque_nm:>7.3f}"
+        )
     return EXIT_OK
 
 

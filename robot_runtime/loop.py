@@ -37,6 +37,9 @@ from robot_runtime.model.sagittal import SagittalModel
 FloatArray = NDArray[np.float64]
 
 SUPPORT_CODES = {"none": 0, "left": 1, "right": 2, "both": 3}
+#: A wrench whose time stamp has not advanced for this long (s) is stale: 20 samples of a
+#: 100 Hz FT 300 stream, long enough not to trip on a stall of the host.
+FT_TIMEOUT_S = 0.2
 
 
 @dataclass(slots=True)
@@ -214,7 +217,7 @@ def run_closed_loop(
     control_dt_s: float,
     controller: PaperController | None = None,
     tare_samples: int = 20,
-    ft_timeout_s: float = 0.05,
+    ft_timeout_s: float = FT_TIMEOUT_S,
     realtime: bool = False,
     progress: Callable[[float], None] | None = None,
 ) -> LoopResult:

@@ -21,7 +21,7 @@ from robot_runtime.body import Body
 from robot_runtime.control.params import ControllerParams
 from robot_runtime.description import RobotDescription
 from robot_runtime.hardware import HardwareConfig
-from robot_runtime.loop import SUPPORT_CODES, LoopResult, SensorMount
+from robot_runtime.loop import FT_TIMEOUT_S, SUPPORT_CODES, LoopResult, SensorMount
 
 FloatArray = NDArray[np.float64]
 #: Trace columns that hold wall-clock measurements: left out of ``trace_sha256``.
@@ -299,6 +299,7 @@ def run_emulated_session(
     options: object | None = None,
     calibration: object | None = None,
     progress: Callable[[float], None] | None = None,
+    ft_timeout_s: float | None = None,
 ) -> LoopResult:
     """The closed loop through the wires: the emulated robot (MuJoCo behind byte-exact
     emulators) driven by the real drivers, paced in real time (the emulators pace wire time
@@ -322,7 +323,7 @@ def run_emulated_session(
     try:
         body = make_hardware_body(description, robot.hardware_for_drivers(), calibration)
         try:
-            return run_closed_loop(
+            result = run_closed_loop(
                 description,
                 params,
                 body,
@@ -333,8 +334,11 @@ def run_emulated_session(
                 controller=controller,
                 realtime=True,
                 progress=progress,
+                ft_timeout_s=FT_TIMEOUT_S if ft_timeout_s is None else ft_timeout_s,
             )
         finally:
-            body.close()
+            closing = body.close_quietly()
+        result.events.extend(closing)
+        return result
     finally:
         robot.close()

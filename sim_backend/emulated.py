@@ -198,7 +198,6 @@ def start_emulated(
             rng=rng,
         )
     fs = hardware.ft_sensor
-    ft_stop = next((f.at_s for f in opts.faults if f.kind == "ft_stop"), None)
     ft: Ft300Emulator | DynPickEmulator
     if fs.kind == "ft300":
         ft = Ft300Emulator(
@@ -206,7 +205,6 @@ def start_emulated(
             baud=fs.baud,
             crc_error_rate=crc,
             rng=rng if crc else None,
-            stream_stops_after_s=ft_stop,
         )
     else:
         ft = DynPickEmulator(
@@ -214,7 +212,6 @@ def start_emulated(
             baud=fs.baud,
             garble_rate=crc,
             rng=rng if crc else None,
-            records_stop_after_s=ft_stop,
         )
     robot = EmulatedRobot(
         description,

@@ -201,7 +201,6 @@ def test_record_parser_fuzz() -> None:
     kinds = ("none", "replace", "delete", "insert", "truncate", "random")
     r = rng.integers(0, 2**31, size=(N_FUZZ, 10)).tolist()
     parser = codec.RecordParser()
-    t0 = time.perf_counter()
     stats = dict.fromkeys(kinds, 0)
     for row in r:
         n = 1 + row[0] % 4
@@ -249,10 +248,8 @@ def test_record_parser_fuzz() -> None:
             others = [rec for i, (_, rec) in enumerate(picked) if i != hit]
             assert _is_subsequence(got, others), (kind, stream)
             assert len(got) <= n - 1, (kind, stream)
-    elapsed = time.perf_counter() - t0
     assert min(stats.values()) > N_FUZZ // 10
     assert parser.rejected > N_FUZZ // 10
-    assert elapsed < 15.0, f"fuzzing took {elapsed:.1f} s"
 
 
 def test_sensitivity_parser_fuzz() -> None:

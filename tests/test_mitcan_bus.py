@@ -572,7 +572,9 @@ def test_paced_emulator_never_beats_the_wire(
             t0 = time.perf_counter()
             bus.write(goal)
             took = time.perf_counter() - t0
-            assert limit * 0.98 <= took < limit + 0.03
+            # pacing never beats the wire; the upper bound only catches a hang (the machine is
+            # shared: speed is measured by bench/bus_cycle_can.py, not here)
+            assert limit * 0.98 <= took < limit + 1.0
     finally:
         bus.close()
         emu.stop()

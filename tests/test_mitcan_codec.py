@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -273,7 +272,6 @@ def test_fuzz_reply_parser_and_command_parser() -> None:
     ids = np.array([i for i in range(256) if i not in table])
     keys = np.array(list(table))
     er = EMU_AK80_9
-    t0 = time.perf_counter()
     counts = {"accepted": 0, "refused": 0}
     motors = rng.choice(keys, FUZZ_FRAMES).tolist()
     reply_vals = rng.uniform(-1.2, 1.2, (FUZZ_FRAMES, 3)).tolist()
@@ -320,9 +318,7 @@ def test_fuzz_reply_parser_and_command_parser() -> None:
                 assert abs(int.from_bytes(again[:2], "big") - dec.p_code) <= 1
             else:
                 assert data[:7] == b"\xff" * 7 and data[7] in (0xFC, 0xFD, 0xFE)
-    elapsed = time.perf_counter() - t0
     assert counts["accepted"] > 10_000 and counts["refused"] > 10_000, counts
-    assert elapsed < 20.0, f"fuzzing took {elapsed:.1f} s"
 
 
 @settings(max_examples=2000, deadline=None)

@@ -433,9 +433,11 @@ def test_ft_sensor_that_stops_streaming_stops_the_loop() -> None:
     assert result.fault is not None, "the loop ran to the end on a stale F/T reading"
     assert sim.sensor.name in result.fault or "F/T" in result.fault
     assert result.fell is None
-    # the last fresh sample is the tick at stop_s; allow the loop's staleness timeout (50 ms)
+    # the last fresh sample is the tick at stop_s; allow the loop's staleness timeout
+    from robot_runtime.loop import FT_TIMEOUT_S
+
     last_t = float(result.column("t")[-1])
-    assert last_t < stop_s - TARE_S + 0.05 + 2 * DT, last_t
+    assert last_t < stop_s - TARE_S + FT_TIMEOUT_S + 2 * DT, last_t
     assert len(result.trace) < round(duration / DT)
     names = event_names(result)
     assert "hold" in names or "estop" in names, result.events

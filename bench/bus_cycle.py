@@ -1,0 +1,185 @@
+"""Bus cycle rate against the wire-time limit, through the byte-exact emulators.
+
+Dynamixel half: one full 14-servo cycle is the driver's :meth:`DynamixelBus.read` (one Sync
+Read of Present Current, Velocity and Position, 10 bytes per servo) plus
+:meth:`DynamixelBus.write` (one Sync Write of Goal Position), with Return Delay Time 0, against
+:class:`~sim_backend.emulators.dynamixel.DynamixelEmulator`, which paces the replies at the
+wire time of the configured baud rate (a pty would otherwise deliver them instantly).
+
+The limit is computed from the packet sizes and the baud rate (8N1: 10 bits a byte): the
+Sync Read instruction, 14 status packets and the Sync Write.  protocols/README.md section 5
+gives 3.22 ms at 1 Mbaud for 4-byte reads; the same arithmetic is printed as a cross-check.
+The ratio is limit / measured cycle (1.0: the wire is never idle); the target is >= 0.9.
+The driver's CPU time per cycle is the calling thread's (``time.thread_time``), so it leaves
+out the emulator's thread.  Medians are reported: the machines these run on are shared and
+their speed swings.
+
+The emulator serves the pty from a thread of this process, so the driver and the emulator
+share one interpreter lock: only one of them runs Python at a time, and every hand-off is a
+thread wake-up.  By default the process is pinned to one CPU while it measures (hand-offs on
+one core skip the cross-core wake-up; with the lock there is no parallelism to lose), as a
+real-time host would pin its bus thread; ``--no-pin`` measures without.
+
+Another engineer adds the CAN half as ``can_cycle(bitrate) -> dict`` next to
+:func:`dynamixel_cycle` and a line in :func:`main`.
+
+Each figure is the best of ``--repeat`` runs (the median cycle of each run), beside the cycle
+with pacing off: what the driver and the emulator cost in software, the floor under the
+overhead.
+
+Run: ``.venv/bin/python bench/bus_cycle.py [--cycles 1000] [--repeat 3] [--fast-read]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import itertools
+import os
+import statistics
+import sys
+import time
+from collections.abc import Iterator
+
+from drivers.dynamixel import DynamixelBus, codec
+from robot_runtime.description import load_description
+from sim_backend.emulators.dynamixel import DynamixelEmulator
+from sim_backend.mjcf import build_model
+from sim_backend.world import SimWorld
+
+ROBOT = "small14"
+TARGET_RATIO = 0.9
+
+
+def readme_limit_s(baud: int, n: int = 14) -> float:
+    """README section 5: Sync Read of Present Position (4 bytes) + Sync Write, in seconds."""
+    ids = range(1, n + 1)
+    sync_read = len(codec.sync_read(132, 4, ids))
+    replies = n * (codec.STATUS_OVERHEAD + 4)
+    sync_write = len(codec.sync_write(116, 4, [(i, bytes(4)) for i in ids]))
+    return (sync_read + replies + sync_write) * 10.0 / baud
+
+
+@contextlib.contextmanager
+def pinned(enabled: bool = True) -> Iterator[int | None]:
+    """Pin this process to one of its CPUs for the block; yields the CPU (None: not pinned)."""
+    if not enabled or not hasattr(os, "sched_setaffinity"):
+        yield None
+        return
+    before = os.sched_getaffinity(0)
+    cpu = max(before)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        yield cpu
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def dynamixel_cycle(
+    baud: int,
+    *,
+    cycles: int = 1000,
+    warmup: int = 100,
+    fast_read: bool = False,
+    pacing: bool = True,
+) -> dict[str, float]:
+    """Measure ``cycles`` full 14-servo bus cycles at ``baud`` against the emulator.
+
+    Returns a dict of: ``baud``, ``servos``, ``cycles``, ``limit_ms`` (wire-time limit of one
+    cycle), ``cycle_ms`` (median measured), ``cycle_mean_ms``, ``cycle_p90_ms``, ``rate_hz``
+    (1 / median), ``limit_hz``, ``ratio`` (limit / median cycle), ``cpu_us`` (driver CPU per
+    cycle), ``retries`` (the driver's retries during the run: 0 on a healthy link).  With
+    ``pacing=False`` the emulator answers at once: the cycle is then what the driver and the
+    emulator cost in software (and ``ratio`` is meaningless).
+    """
+    description = load_description(ROBOT)
+    world = SimWorld(build_model(description), keyframe="home")
+    emulator = DynamixelEmulator(world, description, baud=baud, return_delay_time=0, pacing=pacing)
+    emulator.start()
+    bus = DynamixelBus(emulator.port, description, baud=baud, poll_budget=0.0, fast_read=fast_read)
+    try:
+        bus.configure()
+        bus.activate()
+        goal = bus.read().position_rad.copy()
+        for _ in range(warmup):
+            bus.read()
+            bus.write(goal)
+        retries0 = bus.stats.retries
+        stamps = [0.0] * (cycles + 1)
+        cpu0 = time.thread_time()
+        for k in range(cycles):
+            stamps[k] = time.perf_counter()
+            bus.read()
+            bus.write(goal)
+        stamps[cycles] = time.perf_counter()
+        cpu = time.thread_time() - cpu0
+        durations = [b - a for a, b in itertools.pairwise(stamps)]
+        limit = bus.cycle_wire_s()
+        median = statistics.median(durations)
+        return {
+            "baud": float(baud),
+            "servos": float(len(bus.joint_names)),
+            "cycles": float(cycles),
+            "limit_ms": limit * 1e3,
+            "cycle_ms": median * 1e3,
+            "cycle_mean_ms": statistics.fmean(durations) * 1e3,
+            "cycle_p90_ms": statistics.quantiles(durations, n=10)[-1] * 1e3,
+            "rate_hz": 1.0 / median,
+            "limit_hz": 1.0 / limit,
+            "ratio": limit / median,
+            "cpu_us": cpu / cycles * 1e6,
+            "retries": float(bus.stats.retries - retries0),
+        }
+    finally:
+        bus.close()
+        emulator.close()
+
+
+def best_of(repeat: int, baud: int, **kwargs: object) -> dict[str, float]:
+    """:func:`dynamixel_cycle` ``repeat`` times; the run with the shortest median cycle."""
+    runs = [dynamixel_cycle(baud, **kwargs) for _ in range(max(1, repeat))]  # type: ignore[arg-type]
+    return min(runs, key=lambda r: r["cycle_ms"])
+
+
+def _line(name: str, r: dict[str, float], software: dict[str, float] | None) -> str:
+    verdict = "ok" if r["ratio"] >= TARGET_RATIO else f"below target {TARGET_RATIO}"
+    sw = "" if software is None else f"; unpaced (software only) {software['cycle_ms']:.3f} ms"
+    return (
+        f"{name:<20} {r['baud'] / 1e6:3.1f} Mbaud: limit {r['limit_ms']:.3f} ms "
+        f"({r['limit_hz']:.0f} Hz), cycle {r['cycle_ms']:.3f} ms median (mean "
+        f"{r['cycle_mean_ms']:.3f}, p90 {r['cycle_p90_ms']:.3f}) = {r['rate_hz']:.0f} Hz, "
+        f"ratio {r['ratio']:.3f} [{verdict}]; driver CPU {r['cpu_us']:.0f} us/cycle; "
+        f"retries {r['retries']:.0f}{sw}"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cycles", type=int, default=1000)
+    parser.add_argument("--fast-read", action="store_true", help="also with Fast Sync Read")
+    parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU")
+    parser.add_argument("--repeat", type=int, default=3, help="best of this many runs")
+    args = parser.parse_args(argv)
+    print(
+        f"README 5 cross-check: 14 x 4-byte sync read + sync write at 1 Mbaud = "
+        f"{readme_limit_s(1_000_000) * 1e3:.2f} ms (README: 3.22 ms)"
+    )
+    print(
+        f"bus cycle: {ROBOT}, 14 servos, sync read 126..135 (current, velocity, position) "
+        "+ sync write of goal positions, return delay 0"
+    )
+    with pinned(not args.no_pin) as cpu:
+        print("pinned to CPU", cpu if cpu is not None else "(none)")
+        for baud in (1_000_000, 4_000_000):
+            for fast in (False, True) if args.fast_read else (False,):
+                paced = best_of(args.repeat, baud, cycles=args.cycles, fast_read=fast)
+                software = best_of(
+                    args.repeat, baud, cycles=args.cycles, fast_read=fast, pacing=False
+                )
+                name = "dynamixel fast read" if fast else "dynamixel sync read"
+                print(_line(name, paced, software))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,192 @@
+"""The whole robot through the wires: real drivers, byte-exact emulators, MuJoCo.
+
+Each run is paced in real time (the emulators pace wire time, the F/T sensor streams in wall
+time), so these tests cost their simulated duration or a little more.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from robot_runtime import session
+from robot_runtime.control.params import ControllerParams, load_params
+from robot_runtime.description import RobotDescription, load_description
+from robot_runtime.hardware import load_hardware
+from robot_runtime.loop import LoopResult
+from sim_backend.emulated import EmulatedOptions
+from sim_backend.faults import parse_fault
+from sim_backend.operator import OperatorProfile
+
+DT = 0.005
+PUSH = OperatorProfile(kind="steady_push", magnitude_n=0.4, start_s=0.5, ramp_s=0.5)
+
+
+@pytest.fixture(scope="module")
+def small14() -> RobotDescription:
+    return load_description("small14")
+
+
+@pytest.fixture(scope="module")
+def params() -> ControllerParams:
+    return load_params("small14")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hardware", ["emulated-dynamixel", "emulated-mitcan"])
+def test_push_through_the_wires_steps_like_the_direct_sim(
+    hardware: str, small14: RobotDescription, params: ControllerParams
+) -> None:
+    duration = 9.0
+    direct = session.run_sim_session(small14, params, PUSH, duration, DT)
+    wired = session.run_emulated_session(
+        small14, params, load_hardware(hardware), PUSH, duration, DT
+    )
+    assert direct.fault is None and direct.fell is None
+    assert wired.fault is None, wired.fault
+    assert wired.fell is None, wired.fell
+    assert len(wired.trace) == round(duration / DT)
+    assert len(direct.steps) >= 3
+    assert abs(len(wired.steps) - len(direct.steps)) <= 1
+    assert all(s.direction > 0 for s in wired.steps)
+    s = session.summarise_session(wired, params, small14.name, "wired", DT)
+    assert s["cop_inside_fraction"]["double_support"] >= 0.99
+    # the bar force the real F/T driver reports follows the operator's push
+    import numpy as np
+
+    fx, push = wired.column("f_x"), wired.column("push_x")
+    plateau = push > 0.39
+    assert np.median(np.abs(fx[plateau] - push[plateau])) < 0.05
+
+
+def _run_faulted(
+    small14: RobotDescription,
+    params: ControllerParams,
+    hardware: str,
+    spec: str,
+    duration: float = 4.0,
+) -> LoopResult:
+    fault = parse_fault(spec, small14.joint_names)
+    return session.run_emulated_session(
+        small14,
+        params,
+        load_hardware(hardware),
+        OperatorProfile(),
+        duration,
+        DT,
+        options=EmulatedOptions(faults=(fault,)),
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("hardware", "spec", "words"),
+    [
+        ("emulated-dynamixel", "overheat:J3@1.5", ("J3", "overheat")),
+        ("emulated-dynamixel", "drop:J7@1.5", ("J7",)),
+        ("emulated-dynamixel", "bus_gone@1.5", ("dynamixel",)),
+        ("emulated-dynamixel", "ft_stop@1.5", ("FT 300", "stopped streaming")),
+        ("emulated-mitcan", "overheat:J3@1.5", ("J3",)),
+        ("emulated-mitcan", "drop:J7@1.5", ("J7",)),
+        ("emulated-mitcan", "bus_gone@1.5", ("MIT CAN",)),
+    ],
+)
+def test_each_fault_ends_in_a_named_error_and_torque_off(
+    hardware: str,
+    spec: str,
+    words: tuple[str, ...],
+    small14: RobotDescription,
+    params: ControllerParams,
+) -> None:
+    t0 = time.monotonic()
+    r = _run_faulted(small14, params, hardware, spec)
+    assert time.monotonic() - t0 < 30.0  # never a hang
+    assert r.fault is not None, f"{spec}: the run ended without a fault"
+    for w in words:
+        assert w.lower() in r.fault.lower(), (spec, r.fault)
+    events = [e for _, e, _ in r.events]
+    assert "estop" in events or "torque_off" in events
+    # fault times count from the emulator's start; the loop's clock starts after the 0.1 s tare
+    assert 1.35 <= r.trace[-1, 0] < 2.5  # stopped shortly after the fault, not before
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hardware", ["emulated-dynamixel", "emulated-mitcan"])
+def test_one_percent_corrupted_packets_are_survived(
+    hardware: str, small14: RobotDescription, params: ControllerParams
+) -> None:
+    r = _run_faulted(small14, params, hardware, "crc:1%", duration=3.0)
+    assert r.fault is None, r.fault
+    assert r.fell is None
+    assert len(r.trace) == round(3.0 / DT)
+
+
+@pytest.mark.slow
+def test_emulate_command_serves_ports_that_scan_finds(tmp_path: Path) -> None:
+    ports = tmp_path / "ports.json"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "robot_runtime",
+            "emulate",
+            "--hardware",
+            "emulated-dynamixel",
+            "--ports-file",
+            str(ports),
+            "--duration",
+            "20",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        info = json.loads(line)
+        assert info == json.loads(ports.read_text())
+        port = info["servo_bus"]["port"]
+        assert os.path.exists(port)
+        assert os.path.exists(info["ft_sensor"]["port"])
+        out = subprocess.run(
+            [sys.executable, "-m", "robot_runtime", "scan", "--port", port, "--baud", "1000000"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert out.returncode == 0, out.stdout + out.stderr
+        rows = [r for r in out.stdout.splitlines()[1:] if r.strip()]
+        assert len(rows) == 14
+        assert all("XL430-W250" in r for r in rows)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+    assert proc.returncode == 0
+
+
+def test_fault_grammar_errors_name_the_spec(small14: RobotDescription) -> None:
+    from robot_runtime.errors import ConfigError
+
+    assert parse_fault("overheat:J3@5", small14.joint_names).joint == "J3"
+    assert parse_fault("crc:1%", small14.joint_names).rate == pytest.approx(0.01)
+    assert parse_fault("bus_gone@10", small14.joint_names).at_s == 10.0
+    for bad in (
+        "overheat@5",
+        "crc:x%",
+        "boil:J1",
+        "drop:J99@1",
+        "ft_stop:J1@2",
+        "overheat:J3@-1",
+        "crc:0%",
+    ):
+        with pytest.raises(ConfigError) as info:
+            parse_fault(bad, small14.joint_names)
+        assert bad in str(info.value)
