@@ -20,6 +20,7 @@ from robot_runtime.errors import ConfigError, RobotRuntimeError
 if TYPE_CHECKING:
     from robot_runtime.control.params import ControllerParams
     from robot_runtime.description import RobotDescription
+    from robot_runtime.hardware import HardwareConfig
     from robot_runtime.scenario import Scenario
 
 EXIT_OK = 0
@@ -135,6 +136,46 @@ def _parser() -> argparse.ArgumentParser:
     rate.add_argument("--baud", type=int, default=1_000_000, help="Dynamixel baud rate")
     rate.add_argument("--all-bauds", action="store_true", help="try every Dynamixel baud rate")
     scan.add_argument("--ids", default="1-32", help="ids to probe, e.g. 1-14 (MIT CAN)")
+
+    doc = sub.add_parser(
+        "bus-doctor",
+        help="measure the servo bus: round trips, return delay, USB latency, loop rate",
+        description="Measure the configured servo bus (reads only, torque stays off): the "
+        "round trip of a ping per servo, each servo's Return Delay Time, the USB adapter's "
+        "latency timer on Linux, a full state read; predict the achievable loop rate.",
+    )
+    doc.add_argument("--robot", default="small14", help="robot name or TOML path")
+    doc.add_argument("--hardware", required=True, help="hardware config name or TOML path")
+    doc.add_argument(
+        "--emulated",
+        type=Path,
+        metavar="FILE",
+        help="take the ports from the JSON line `robot-runtime emulate` wrote",
+    )
+    doc.add_argument(
+        "--rate",
+        type=_duration,
+        default=200.0,
+        metavar="HZ",
+        help="the control rate to check against (default 200)",
+    )
+
+    cal = sub.add_parser("calibrate", help="calibrate the servos or the F/T sensor, or verify")
+    cal.add_argument("what", choices=("servos", "ft", "verify"))
+    cal.add_argument("--robot", default="small14", help="robot name or TOML path")
+    cal.add_argument("--hardware", required=True, help="hardware config name or TOML path")
+    cal.add_argument(
+        "--emulated",
+        type=Path,
+        metavar="FILE",
+        help="take the ports from the JSON line `robot-runtime emulate` wrote",
+    )
+    cal.add_argument("--calib", type=Path, required=True, help="the calibration file")
+    cal.add_argument(
+        "--joint", action="append", default=[], help="recalibrate only this joint (repeatable)"
+    )
+    cal.add_argument("--samples", type=int, default=50, help="readings to average")
+    cal.add_argument("--yes", action="store_true", help="do not ask for confirmation")
 
     sub.add_parser("configs", help="list the robots, controllers and scenarios found")
     return parser
@@ -370,6 +411,123 @@ def _cmd_scan(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _hardware_from(args: argparse.Namespace) -> HardwareConfig:
+    """The hardware config, with the ports of a running emulator if ``--emulated`` is given."""
+    import json
+
+    from robot_runtime.hardware import load_hardware
+
+    hw = load_hardware(args.hardware)
+    if args.emulated is None:
+        return hw
+    try:
+        info = json.loads(args.emulated.read_text().splitlines()[0])
+        bus = info["servo_bus"]
+        ft = info["ft_sensor"]["port"]
+    except (OSError, ValueError, KeyError, IndexError) as exc:
+        raise ConfigError(
+            str(args.emulated), "", None, f"not the JSON line of `robot-runtime emulate`: {exc}"
+        ) from exc
+    from dataclasses import replace
+
+    if bus.get("kind") == "mitcan":
+        hw = hw.with_ports(can_channel=bus["channel"], ft_port=ft)
+        return replace(hw, servo_bus=replace(hw.servo_bus, interface=bus["interface"]))
+    return hw.with_ports(servo_port=bus["port"], ft_port=ft)
+
+
+def _cmd_bus_doctor(args: argparse.Namespace) -> int:
+    from drivers.doctor import diagnose
+    from robot_runtime.description import load_description
+    from robot_runtime.session import make_hardware_body
+
+    description = load_description(args.robot)
+    hw = _hardware_from(args)
+    body = make_hardware_body(description, hw)
+    try:
+        body.bus.configure()
+        report = diagnose(body.bus, description, hw.servo_bus.port or None, args.rate)
+    finally:
+        body.close_quietly()
+    print("\n".join(report.lines()))
+    return EXIT_OK if not report.problems else EXIT_FAULT
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from calib import fileio, procedures
+    from calib.model import calibration_from_description
+    from robot_runtime.description import load_description
+    from robot_runtime.session import make_hardware_body
+
+    description = load_description(args.robot)
+    hw = _hardware_from(args)
+    if args.calib.exists():
+        calibration = fileio.load_calibration(args.calib, description)
+    else:
+        calibration = calibration_from_description(description, description.name)
+
+    def confirm(question: str) -> bool:
+        if args.yes:
+            print(f"{question} [yes: --yes]")
+            return True
+        return input(f"{question} [y/N] ").strip().lower() in ("y", "yes")
+
+    tty = sys.stdout.isatty()
+
+    def show(p: procedures.Progress) -> None:
+        values = " ".join(f"{k} {v:+.3f}" for k, v in p.values.items())
+        text = (
+            f"  {p.step}"
+            + (f" {p.joint}" if p.joint else "")
+            + (f" {p.done}/{p.total}" if p.total else "")
+            + (f": {values}" if values else "")
+        )
+        if p.message:
+            text += f" ({p.message})"
+        if tty:
+            print("\r" + text.ljust(78), end="", flush=True)
+        elif p.step in ("done", "waiting for the operator") or p.done == p.total:
+            print(text)
+
+    body = make_hardware_body(description, hw, calibration)
+    try:
+        if args.what == "verify":
+            body.bus.configure()
+            report = procedures.verify(calibration, body.bus, description)
+            print(report.summary())
+            return EXIT_OK if report.ok else EXIT_FAULT
+        if args.what == "ft":
+            body.sensor.configure()
+            ft = calibration.ft[0] if calibration.ft else None
+            if ft is None:
+                raise ConfigError(str(args.calib), "ft", None, "the file has no F/T sensor")
+            if not confirm("Is the bar unloaded (nobody touching it)?"):
+                return EXIT_USAGE
+            new = procedures.calibrate_ft(body.sensor, args.samples, calibration=ft, progress=show)
+            calibration = calibration.with_ft(new)
+        else:
+            body.bus.configure()
+            joints = tuple(args.joint) or None
+            calibration = procedures.capture_zero(
+                body.bus,
+                joints,
+                calibration=calibration,
+                samples=args.samples,
+                confirm=lambda: confirm(
+                    "Torque is off. Put the robot in its zero pose (docs/calibration.md). Ready?"
+                ),
+                progress=show,
+            )
+        result = fileio.save_calibration(calibration, args.calib, description=description)
+        print(
+            f"saved {result.path}"
+            + (f" (previous kept as {result.backup})" if result.backup else "")
+        )
+        return EXIT_OK
+    finally:
+        body.close_quietly()
+
+
 def _cmd_configs(args: argparse.Namespace) -> int:
     for kind in ("robots", "controllers", "scenarios", "hardware"):
         print(f"{kind}: {', '.join(available(kind)) or '(none)'}")
@@ -384,6 +542,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "sim": _cmd_sim,
             "emulate": _cmd_emulate,
             "scan": _cmd_scan,
+            "bus-doctor": _cmd_bus_doctor,
+            "calibrate": _cmd_calibrate,
             "configs": _cmd_configs,
         }
         return commands[args.command](args)

@@ -190,3 +190,93 @@ def test_fault_grammar_errors_name_the_spec(small14: RobotDescription) -> None:
         with pytest.raises(ConfigError) as info:
             parse_fault(bad, small14.joint_names)
         assert bad in str(info.value)
+
+
+@pytest.mark.slow
+def test_bus_doctor_and_calibration_commands_against_the_emulator(tmp_path: Path) -> None:
+    ports = tmp_path / "ports.json"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "robot_runtime",
+            "emulate",
+            "--hardware",
+            "emulated-dynamixel",
+            "--ports-file",
+            str(ports),
+            "--duration",
+            "40",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "robot_runtime", *args],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+
+    try:
+        assert proc.stdout is not None
+        json.loads(proc.stdout.readline())
+        doctor = cli("bus-doctor", "--hardware", "emulated-dynamixel", "--emulated", str(ports))
+        assert doctor.returncode == 0, doctor.stdout + doctor.stderr
+        assert "return delay: 0 µs on every servo" in doctor.stdout  # the driver fixed 500 µs
+        assert "achievable loop rate" in doctor.stdout
+        rate = int(doctor.stdout.split("achievable loop rate: ")[1].split(" Hz")[0])
+        assert 100 < rate < 300  # a 14-servo cycle at 1 Mbaud: wire limit 246 Hz
+        sim_cal = Path(__file__).parents[1] / "configs" / "calibration" / "small14-sim.toml"
+        verify = cli(
+            "calibrate",
+            "verify",
+            "--hardware",
+            "emulated-dynamixel",
+            "--emulated",
+            str(ports),
+            "--calib",
+            str(sim_cal),
+        )
+        assert verify.returncode == 0, verify.stdout + verify.stderr
+        assert "ok" in verify.stdout
+        cal = tmp_path / "small14.toml"
+        cal.write_text(sim_cal.read_text())
+        ft = cli(
+            "calibrate",
+            "ft",
+            "--hardware",
+            "emulated-dynamixel",
+            "--emulated",
+            str(ports),
+            "--calib",
+            str(cal),
+            "--yes",
+            "--samples",
+            "10",
+        )
+        assert ft.returncode == 0, ft.stdout + ft.stderr
+        assert "previous kept as" in ft.stdout
+        from calib.fileio import list_backups, load_calibration
+
+        assert len(list_backups(cal)) == 1
+        tared = load_calibration(cal)
+        assert any(abs(b) > 1e-6 for b in tared.ft[0].bias)  # the sensor's weight was tared
+        bad = cli(
+            "calibrate",
+            "verify",
+            "--hardware",
+            "emulated-dynamixel",
+            "--emulated",
+            str(tmp_path / "missing.json"),
+            "--calib",
+            str(cal),
+        )
+        assert bad.returncode == 2
+        assert "missing.json" in bad.stderr and "Traceback" not in bad.stderr
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
