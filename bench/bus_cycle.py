@@ -20,8 +20,8 @@ thread wake-up.  By default the process is pinned to one CPU while it measures (
 one core skip the cross-core wake-up; with the lock there is no parallelism to lose), as a
 real-time host would pin its bus thread; ``--no-pin`` measures without.
 
-Another engineer adds the CAN half as ``can_cycle(bitrate) -> dict`` next to
-:func:`dynamixel_cycle` and a line in :func:`main`.
+The MIT CAN half (14 actuators at 1 Mbit/s) is ``bench/bus_cycle_can.py``, run by
+:func:`main` after the Dynamixel figures (``--no-can`` skips it).
 
 Each figure is the best of ``--repeat`` runs (the median cycle of each run), beside the cycle
 with pacing off: what the driver and the emulator cost in software, the floor under the
@@ -159,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fast-read", action="store_true", help="also with Fast Sync Read")
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU")
     parser.add_argument("--repeat", type=int, default=3, help="best of this many runs")
+    parser.add_argument("--no-can", action="store_true", help="skip the MIT CAN half")
     args = parser.parse_args(argv)
     print(
         f"README 5 cross-check: 14 x 4-byte sync read + sync write at 1 Mbaud = "
@@ -178,6 +179,13 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 name = "dynamixel fast read" if fast else "dynamixel sync read"
                 print(_line(name, paced, software))
+    if not args.no_can:
+        # the CAN half lives beside this file (bench/bus_cycle_can.py)
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        import bus_cycle_can
+
+        print("MIT CAN, 14 actuators at 1 Mbit/s:")
+        bus_cycle_can.main([])
     return 0
 
 

@@ -111,12 +111,12 @@ def _best(runs: list[dict[str, float]]) -> dict[str, float]:
     return best
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else "")
     parser.add_argument("--bitrate", type=int, default=1_000_000)
     parser.add_argument("--cycles", type=int, default=400)
     parser.add_argument("--repeat", type=int, default=3)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     print(
         f"MIT CAN, 14 actuators at {args.bitrate / 1e6:g} Mbit/s, worst-case bit stuffing, "
         f"best of {args.repeat} x {args.cycles} cycles (read + write)"
