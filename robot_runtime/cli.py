@@ -176,6 +176,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     cal.add_argument("--samples", type=int, default=50, help="readings to average")
     cal.add_argument("--yes", action="store_true", help="do not ask for confirmation")
+    cal.add_argument(
+        "--zero-only",
+        action="store_true",
+        help="servos: capture the zero pose only, keep the recorded ranges",
+    )
 
     sub.add_parser("configs", help="list the robots, controllers and scenarios found")
     return parser
@@ -518,6 +523,26 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                 ),
                 progress=show,
             )
+            if tty:
+                print()
+            if not args.zero_only:
+                import select
+                import time as _time
+
+                def advance(joint: str, n: int) -> bool:
+                    # sample every 20 ms until the operator presses Enter
+                    if n == 0:
+                        print(f"\n  Move {joint} slowly through its whole range, then press Enter.")
+                    _time.sleep(0.02)
+                    ready, _, _ = select.select([sys.stdin], [], [], 0.0)
+                    if ready:
+                        sys.stdin.readline()
+                        return False
+                    return True
+
+                calibration = procedures.sweep_ranges(
+                    body.bus, joints, calibration=calibration, advance=advance, progress=show
+                )
         result = fileio.save_calibration(calibration, args.calib, description=description)
         print(
             f"saved {result.path}"
