@@ -113,7 +113,7 @@ def _parser() -> argparse.ArgumentParser:
         default=[],
         metavar="SPEC",
         help="inject a fault, e.g. overheat:J3@5, crc:1%%, drop:J7@3, ft_stop@8, "
-        "bus_gone@10 (repeatable; grammar in docs/emulators.md)",
+        "bus_gone@10 (repeatable; grammar in docs/drivers.md)",
     )
     emu.add_argument("--seed", type=_seed, default=0, help="seed of the random faults")
     emu.add_argument("--ports-file", type=Path, help="also write the JSON line to this file")
