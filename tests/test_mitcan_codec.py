@@ -142,7 +142,9 @@ def _emu_ranges(r: MitRanges) -> emu.ActuatorRanges:
 
 
 def _lsb(lo: float, hi: float, bits: int) -> float:
-    return (hi - lo) / ((1 << bits) - 1) * (1 + 1e-6) + 1e-6  # float32 rounding slack
+    # one step of the code, plus the firmware's float32 rounding: a value within a few float32
+    # ulps of a code boundary can truncate to the code below (hypothesis found one at kp 160)
+    return (hi - lo) / ((1 << bits) - 1) + 2.0**-20 * max(abs(lo), abs(hi))
 
 
 @settings(max_examples=300, deadline=None)
