@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+from hypothesis import settings
 
 from robot_runtime.control.params import ControllerParams, load_params
 from robot_runtime.description import RobotDescription, load_description
 from robot_runtime.model.sagittal import SagittalModel
+
+# CI runs the property tests derandomized (the same examples on every run, still hundreds of
+# them); a developer's run draws new ones each time.
+settings.register_profile("ci", derandomize=True, deadline=None)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 
 @pytest.fixture(scope="session")
