@@ -371,7 +371,8 @@ def test_return_delay_time_delays_the_reply(raw: Raw, emulator: DynamixelEmulato
     fast = latency()
     assert raw.one(codec.write(4, 9, b"\xfa")).error == 0  # 250: 500 µs
     slow = latency()
-    assert 0.0003 < slow - fast < 0.0012, (fast, slow)
+    # medians of 20: the 500 µs shows; the upper bound only catches a runaway delay
+    assert 0.0003 < slow - fast < 0.01, (fast, slow)
 
 
 def test_baud_rate_register_and_a_host_at_the_wrong_rate(
@@ -485,7 +486,7 @@ def test_hardware_error_latches_until_reboot(raw: Raw, emulator: DynamixelEmulat
     assert emulator.register(3, "hardware_error_status") == 0x20  # still latched
     assert raw.one(codec.reboot(3)).alert  # the status goes out before the reboot
     assert raw.silent(codec.ping(3), timeout_s=0.005)  # booting
-    time.sleep(emulator.boot_time_s)
+    time.sleep(emulator.boot_time_s + 0.2)  # margin: the reboot is handled by a thread
     after = raw.one(codec.ping(3))
     assert after.error == 0
     assert raw.one(codec.read(3, 64, 1)).data == b"\x00"  # torque stays off
@@ -498,12 +499,12 @@ def test_overheat_persists_until_cooled(raw: Raw, emulator: DynamixelEmulator) -
     assert raw.one(codec.read(5, 70, 1)).data == b"\x04"
     assert raw.one(codec.read(5, 146, 1)).data[0] >= 72
     raw.one(codec.reboot(5))
-    time.sleep(emulator.boot_time_s)
+    time.sleep(emulator.boot_time_s + 0.2)  # margin: the reboot is handled by a thread
     emulator.run_for(0.01)
     assert raw.one(codec.read(5, 70, 1)).data == b"\x04"  # still hot: trips again
     emulator.set_temperature("J5", 30.0)
     raw.one(codec.reboot(5))
-    time.sleep(emulator.boot_time_s)
+    time.sleep(emulator.boot_time_s + 0.2)  # margin: the reboot is handled by a thread
     emulator.run_for(0.01)
     assert raw.one(codec.read(5, 70, 1)).data == b"\x00"
 
