@@ -290,12 +290,10 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    import numpy as np
-
     from robot_runtime.config import Table
     from robot_runtime.control.paper import PaperController
     from robot_runtime.control.params import load_params
-    from robot_runtime.control.whole_body import WholeBodyMap
+    from robot_runtime.control.whole_body import initial_pose
     from robot_runtime.description import load_description
     from robot_runtime.hardware import load_hardware
     from robot_runtime.model.sagittal import SagittalModel
@@ -323,15 +321,13 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         )
     params = load_params(controller_name)
     controller = PaperController(SagittalModel.from_description(description), params)
-    out = controller.present_output()
-    q0 = np.zeros(len(description.joints))
-    WholeBodyMap(description, controller.model, params.lean_gain).targets(out, q0)
+    hip, q0 = initial_pose(description, controller)
     robot = start_emulated(
         description,
         hardware,
         operator,
         dt,
-        (out.pose.hx + controller.anchor_x, out.pose.hz),
+        hip,
         q0,
         EmulatedOptions(physics_dt_s=physics_dt, seed=args.seed, faults=faults),
     )

@@ -104,6 +104,16 @@ class SensorMount:
     site_pitch_rad: float = 0.0
     sign: float = 1.0
 
+    @classmethod
+    def for_description(cls, description: RobotDescription) -> SensorMount:
+        """The bar's sensor on the left forearm (``docs/robots.md``): its frame is the
+        forearm's, and it reports the force on the robot."""
+        names = description.joint_names
+        return cls(
+            names.index(description.joint("shoulder_pitch", "left").name),
+            names.index(description.joint("elbow", "left").name),
+        )
+
 
 class BarForceEstimator:
     """World-frame force (x, z) and moment (about y) the operator applies to the arm tip.

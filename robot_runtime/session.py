@@ -279,15 +279,6 @@ def make_hardware_body(
     return Body(bus, sensor, SafetyStage(SafetyLimits.from_description(description)))
 
 
-def sensor_mount(description: RobotDescription) -> SensorMount:
-    """The bar's F/T sensor rides on the left forearm (``docs/robots.md``)."""
-    names = description.joint_names
-    return SensorMount(
-        names.index(description.joint("shoulder_pitch", "left").name),
-        names.index(description.joint("elbow", "left").name),
-    )
-
-
 def run_emulated_session(
     description: RobotDescription,
     params: ControllerParams,
@@ -304,19 +295,15 @@ def run_emulated_session(
     """The closed loop through the wires: the emulated robot (MuJoCo behind byte-exact
     emulators) driven by the real drivers, paced in real time (the emulators pace wire time
     and the F/T sensor streams in wall time)."""
-    import numpy as np
 
     from robot_runtime.control.paper import PaperController
-    from robot_runtime.control.whole_body import WholeBodyMap
+    from robot_runtime.control.whole_body import initial_pose
     from robot_runtime.loop import run_closed_loop
     from robot_runtime.model.sagittal import SagittalModel
     from robot_runtime.registry import body_backend
 
     controller = PaperController(SagittalModel.from_description(description), params)
-    out = controller.present_output()
-    q0 = np.zeros(len(description.joints))
-    WholeBodyMap(description, controller.model, params.lean_gain).targets(out, q0)
-    hip = (out.pose.hx + controller.anchor_x, out.pose.hz)
+    hip, q0 = initial_pose(description, controller)
     robot = body_backend("emulated")(
         description, hardware, operator, control_dt_s, hip, q0, options
     )
@@ -328,7 +315,7 @@ def run_emulated_session(
                 params,
                 body,
                 robot.plant,
-                sensor_mount(description),
+                SensorMount.for_description(description),
                 duration_s,
                 control_dt_s,
                 controller=controller,

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from robot_runtime.body import Body
 from robot_runtime.control.paper import PaperController
-from robot_runtime.control.whole_body import WholeBodyMap
+from robot_runtime.control.whole_body import initial_pose
 from robot_runtime.description import RobotDescription
 from robot_runtime.loop import SUPPORT_CODES, SensorMount, TruthSample
 from robot_runtime.safety import SafetyLimits, SafetyStage
@@ -214,11 +214,8 @@ def make_sim(
     model = build_model(description, timestep_s=opts.physics_dt_s)
     index = ModelIndex.from_model(model, description)
     world = SimWorld(model, max_tilt_deg=opts.max_tilt_deg)
-    out = controller.present_output()
-    wb = WholeBodyMap(description, controller.model, controller.params.lean_gain)
-    q0 = np.zeros(len(description.joints))
-    wb.targets(out, q0)
-    place(world, index, out.pose.hx + controller.anchor_x, out.pose.hz, q0)
+    (hip_x, hip_z), q0 = initial_pose(description, controller)
+    place(world, index, hip_x, hip_z, q0)
     bus = SimServoBus(world, description)
     rng = np.random.default_rng(opts.seed)
     sensor = SimForceTorqueSensor(
@@ -230,9 +227,6 @@ def make_sim(
     )
     safety = SafetyStage(SafetyLimits.from_description(description))
     body = Body(bus, sensor, safety)
-    names = description.joint_names
-    left_sh = names.index(description.joint("shoulder_pitch", "left").name)
-    left_el = names.index(description.joint("elbow", "left").name)
-    mount = SensorMount(left_sh, left_el, 0.0, 1.0)
+    mount = SensorMount.for_description(description)
     plant = SimPlant(world, index, operator, control_dt_s)
     return SimRobot(body, plant, mount, world, bus, sensor)

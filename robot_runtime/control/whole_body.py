@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from robot_runtime.control.paper import ControllerOutput
+from robot_runtime.control.paper import ControllerOutput, PaperController
 from robot_runtime.description import SIDES, RobotDescription
 from robot_runtime.model.sagittal import SagittalModel, middle_joint
 
@@ -114,3 +114,14 @@ class WholeBodyMap:
                 q[i_sh] = ja[6]
             if i_el >= 0:
                 q[i_el] = ja[7]
+
+
+def initial_pose(
+    description: RobotDescription, controller: PaperController
+) -> tuple[tuple[float, float], NDArray[np.float64]]:
+    """Where a body must stand before the controller's first tick: the hip axis's middle
+    ``(x, z)`` in m (world) and the goal of every joint (rad, description order)."""
+    out = controller.present_output()
+    q0 = np.zeros(len(description.joints))
+    WholeBodyMap(description, controller.model, controller.params.lean_gain).targets(out, q0)
+    return (out.pose.hx + controller.anchor_x, out.pose.hz), q0
