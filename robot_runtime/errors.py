@@ -92,3 +92,21 @@ class DeviceFaultError(HalError):
 
 class SafetyError(RobotRuntimeError):
     """The safety stage refused a command or the robot left its safe envelope (e.g. a fall)."""
+
+
+class LinkError(RobotRuntimeError):
+    """The zenoh link between body, brain and dashboard failed: an endpoint that cannot be
+    reached or bound, a bad zenoh config, no body on the asked prefix, a peer that went away.
+
+    Attributes:
+        what: the endpoint, key or peer concerned.
+    """
+
+    def __init__(self, what: str, message: str) -> None:
+        self.what = what
+        super().__init__(f"{what}: {message}")
+
+
+class MessageError(RobotRuntimeError):
+    """A message on the link could not be decoded (size, magic, schema, version, a value out
+    of range); it is counted and dropped, never applied."""

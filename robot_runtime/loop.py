@@ -230,6 +230,7 @@ def run_closed_loop(
     ft_timeout_s: float = FT_TIMEOUT_S,
     realtime: bool = False,
     progress: Callable[[float], None] | None = None,
+    on_tick: Callable[[FloatArray], None] | None = None,
 ) -> LoopResult:
     """Bring the body up (configure, enable holding the present pose, tare the F/T sensor
     unloaded), run the loop for ``duration_s``, end in a safe state (torque off).
@@ -248,6 +249,8 @@ def run_closed_loop(
             stopped streaming, the loop holds the robot and stops (s).
         realtime: pace ticks to wall-clock deadlines (else lockstep: as fast as possible).
         progress: called with the fraction done about every 5 %.
+        on_tick: called with each tick's finished trace row (columns :func:`trace_columns`;
+            the row is reused by the next tick: copy what you keep), e.g. to publish telemetry.
     """
     model = SagittalModel.from_description(description)
     ctrl = controller or PaperController(model, params)
@@ -301,6 +304,7 @@ def run_closed_loop(
             red_z,
             realtime,
             progress,
+            on_tick,
         )
     except BaseException:
         body.estop(plant.time_s - t0, "the loop stopped on an unexpected error")
@@ -342,6 +346,7 @@ def _loop(
     red_z: float,
     realtime: bool,
     progress: Callable[[float], None] | None,
+    on_tick: Callable[[FloatArray], None] | None = None,
 ) -> tuple[int, str | None, str | None, float | None, int, bool]:
     """The ticks of :func:`run_closed_loop`; returns (ticks run, fault, fall, fall time,
     overruns, held)."""
@@ -427,6 +432,8 @@ def _loop(
         wall_now = time.perf_counter()
         row[i_tick + 1] = (wall_now - last_wall) * 1e6
         last_wall = wall_now
+        if on_tick is not None:
+            on_tick(row)
         if progress is not None and k % every == 0:
             progress(k / n)
     else:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -366,10 +367,14 @@ def test_dropped_and_late_replies_are_retried(rig: tuple[DynamixelEmulator, Dyna
     bus.configure()
     emu.drop_next(1)
     bus.read()
-    emu.delay_next(1, 0.06)  # after the timeout, during a later transaction: ignored there
+    # Far beyond the 30 ms timeout (a stalled test thread may still find a reply that came in
+    # before it looked again, and rightly take it), and arriving during a later transaction.
+    emu.delay_next(1, 0.25)
     bus.read()
-    for _ in range(5):
+    until = time.perf_counter() + 0.5
+    while time.perf_counter() < until:
         bus.read()
+    assert emu.stats.late_replies == 1
     assert state(bus) is Lifecycle.INACTIVE
     assert bus.stats.timeouts >= 2
 

@@ -1,0 +1,483 @@
+"""Versioned binary messages of the link (layout in ``docs/protocol.md``).
+
+Every message is a 20-byte header and a fixed little-endian body::
+
+    offset size  field
+    0      2     magic  b"RR"
+    2      1     schema (STATE 1, COMMAND 2, TELEMETRY 3, HEALTH 4, ACK 5, REQUEST 6)
+    3      1     version of that schema's body (all 1 today)
+    4      2     flags (bit 0: STATE carries a simulator truth block)
+    6      2     count: joints (STATE, COMMAND), values (TELEMETRY, HEALTH), bytes (ACK, REQUEST)
+    8      4     seq: the sender's sequence number of this key (wraps at 2**32)
+    12     8     stamp: the sender's monotonic clock when it sent (s; comparable only on one host)
+
+The body's size is a function of the schema, the count and the flags, and decoding checks it
+exactly, then the magic, schema and version, the count against what the receiver expects, and
+that every value that will be applied is finite.  Anything else raises :class:`MessageError`:
+the receiver counts it and drops it, it is never applied.
+
+Encoding packs with :mod:`struct` and numpy views into one buffer per message (a STATE of 14
+joints is 1 kB and takes about 10 µs); decoding copies the arrays out, so nothing keeps a
+reference to zenoh's payload.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robot_runtime.errors import MessageError
+
+FloatArray = NDArray[np.float64]
+
+MAGIC = b"RR"
+HEADER = struct.Struct("<2sBBHHId")
+HEADER_SIZE = HEADER.size  # 20
+
+STATE, COMMAND, TELEMETRY, HEALTH, ACK, REQUEST = 1, 2, 3, 4, 5, 6
+SCHEMA_NAMES = {
+    STATE: "state",
+    COMMAND: "command",
+    TELEMETRY: "telemetry",
+    HEALTH: "health",
+    ACK: "ack",
+    REQUEST: "request",
+}
+VERSION = 1
+FLAG_TRUTH = 0x0001
+
+#: Most joints a STATE or COMMAND may carry; most values of TELEMETRY; most text bytes.
+MAX_JOINTS = 64
+MAX_VALUES = 1024
+MAX_TEXT = 8192
+
+#: What the body is doing, as STATE and HEALTH carry it.
+MODES = ("inactive", "active", "hold", "relaxed", "estop", "fault", "rearm")
+MODE_CODE = {name: i for i, name in enumerate(MODES)}
+
+#: STATE fixed part after the header: t, mode, lifecycle, reserved, cmd_seq, cmd_stamp,
+#: wrench (6), raw wrench (6), wrench stamp.
+_STATE_FIXED = struct.Struct("<dBBHId6d6dd")
+#: per joint: position, velocity, effort, temperature, sent (f64 each) + error flags (u32)
+_STATE_PER_JOINT = 5 * 8 + 4
+#: simulator truth: push (3), tip x z, cop x y, normal force, cop margin, trunk tilt,
+#: bar internal force, support (u8), fell (u8 length) + 62 bytes of text.
+_TRUTH = struct.Struct("<11dBB62s")
+_COMMAND_FIXED = struct.Struct("<IId")
+_TELEMETRY_FIXED = struct.Struct("<II")
+_ACK_FIXED = struct.Struct("<BBH")
+
+LIFECYCLES = ("unconfigured", "inactive", "active", "fault")
+
+#: HEALTH values, in order (units in the names: _s seconds, _ms milliseconds, counts bare).
+HEALTH_FIELDS = (
+    "uptime_s",
+    "cycles",
+    "overruns",
+    "rx_ok",
+    "rx_bad",
+    "rx_stale",
+    "watchdog_holds",
+    "relaxes",
+    "rtt_p50_ms",
+    "rtt_p99_ms",
+    "period_p50_ms",
+    "period_p99_ms",
+    "cmd_age_ms",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class Header:
+    """A decoded header (see the module docstring)."""
+
+    schema: int
+    version: int
+    flags: int
+    count: int
+    seq: int
+    stamp: float
+
+
+def _header(buf: bytes | bytearray | memoryview, schema: int) -> Header:
+    if len(buf) < HEADER_SIZE:
+        raise MessageError(f"{len(buf)} bytes: shorter than the {HEADER_SIZE}-byte header")
+    magic, got_schema, version, flags, count, seq, stamp = HEADER.unpack_from(buf, 0)
+    if magic != MAGIC:
+        raise MessageError(f"bad magic {bytes(magic)!r} (expected {MAGIC!r})")
+    if got_schema != schema:
+        name = SCHEMA_NAMES.get(got_schema, f"unknown schema {got_schema}")
+        raise MessageError(f"a {name} message where a {SCHEMA_NAMES[schema]} was expected")
+    if version != VERSION:
+        raise MessageError(
+            f"{SCHEMA_NAMES[schema]} version {version}; this build reads version {VERSION}"
+        )
+    return Header(got_schema, version, flags, count, seq, stamp)
+
+
+def peek_header(buf: bytes | bytearray | memoryview) -> Header:
+    """The header of any message, checking only its size and magic (for recorders)."""
+    if len(buf) < HEADER_SIZE:
+        raise MessageError(f"{len(buf)} bytes: shorter than the {HEADER_SIZE}-byte header")
+    magic, schema, version, flags, count, seq, stamp = HEADER.unpack_from(buf, 0)
+    if magic != MAGIC:
+        raise MessageError(f"bad magic {bytes(magic)!r} (expected {MAGIC!r})")
+    return Header(schema, version, flags, count, seq, stamp)
+
+
+def _expect_size(buf: bytes | bytearray | memoryview, size: int, what: str) -> None:
+    if len(buf) != size:
+        raise MessageError(f"{what}: {len(buf)} bytes, expected {size}")
+
+
+# ----------------------------------------------------------------------------------- STATE
+
+
+@dataclass(slots=True)
+class Truth:
+    """What only a simulator knows (see :class:`robot_runtime.loop.TruthSample`)."""
+
+    push_n: FloatArray = field(default_factory=lambda: np.full(3, math.nan))
+    tip_x: float = math.nan
+    tip_z: float = math.nan
+    cop_x: float = math.nan
+    cop_y: float = math.nan
+    normal_force_n: float = math.nan
+    cop_margin_m: float = math.nan
+    trunk_tilt_deg: float = math.nan
+    bar_internal_n: float = math.nan
+    support: int = 0
+    fell: str | None = None
+
+
+@dataclass(slots=True)
+class State:
+    """One STATE message: the body's readings at body time ``t`` (s).
+
+    Attributes:
+        t: body time (s): the plant's time in simulation, time since start on hardware.
+        mode: one of :data:`MODES`.
+        lifecycle: the servo bus's lifecycle (one of :data:`LIFECYCLES`).
+        cmd_seq, cmd_stamp: seq and stamp of the last command the body applied (0, NaN: none);
+            the brain's round trip is its clock now minus ``cmd_stamp``.
+        force_n, torque_nm: tared wrench, sensor frame (N, N·m); raw_*: untared.
+        wrench_stamp: time of the wrench sample (s, body clock).
+        position_rad, velocity_radps, effort_nm, temperature_c: per joint, description order.
+        sent_rad: the goals last sent to the servos after the safety stage (NaN: none yet).
+        error_flags: hardware error bits per joint.
+        truth: the simulator's truth (``None`` on hardware).
+    """
+
+    n: int
+    t: float = math.nan
+    mode: str = "inactive"
+    lifecycle: str = "unconfigured"
+    cmd_seq: int = 0
+    cmd_stamp: float = math.nan
+    force_n: FloatArray = field(default_factory=lambda: np.full(3, math.nan))
+    torque_nm: FloatArray = field(default_factory=lambda: np.full(3, math.nan))
+    raw_force_n: FloatArray = field(default_factory=lambda: np.full(3, math.nan))
+    raw_torque_nm: FloatArray = field(default_factory=lambda: np.full(3, math.nan))
+    wrench_stamp: float = math.nan
+    position_rad: FloatArray = field(default_factory=lambda: np.zeros(0))
+    velocity_radps: FloatArray = field(default_factory=lambda: np.zeros(0))
+    effort_nm: FloatArray = field(default_factory=lambda: np.zeros(0))
+    temperature_c: FloatArray = field(default_factory=lambda: np.zeros(0))
+    sent_rad: FloatArray = field(default_factory=lambda: np.zeros(0))
+    error_flags: NDArray[np.uint32] = field(default_factory=lambda: np.zeros(0, np.uint32))
+    truth: Truth | None = None
+
+    @classmethod
+    def empty(cls, n: int, truth: bool = False) -> State:
+        """A state of ``n`` joints, every reading NaN."""
+        nan = math.nan
+        return cls(
+            n,
+            position_rad=np.full(n, nan),
+            velocity_radps=np.full(n, nan),
+            effort_nm=np.full(n, nan),
+            temperature_c=np.full(n, nan),
+            sent_rad=np.full(n, nan),
+            error_flags=np.zeros(n, np.uint32),
+            truth=Truth() if truth else None,
+        )
+
+
+def state_size(n: int, truth: bool) -> int:
+    """Bytes of a STATE message of ``n`` joints."""
+    return HEADER_SIZE + _STATE_FIXED.size + n * _STATE_PER_JOINT + (_TRUTH.size if truth else 0)
+
+
+def encode_state(msg: State, seq: int, stamp: float) -> bytes:
+    """The bytes of ``msg`` with header ``seq`` and ``stamp`` (sender's monotonic s)."""
+    n = msg.n
+    truth = msg.truth
+    buf = bytearray(state_size(n, truth is not None))
+    HEADER.pack_into(
+        buf, 0, MAGIC, STATE, VERSION, FLAG_TRUTH if truth is not None else 0, n,
+        seq & 0xFFFFFFFF, stamp,
+    )  # fmt: skip
+    _STATE_FIXED.pack_into(
+        buf, HEADER_SIZE, msg.t, MODE_CODE[msg.mode], LIFECYCLES.index(msg.lifecycle), 0,
+        msg.cmd_seq & 0xFFFFFFFF, msg.cmd_stamp, *msg.force_n, *msg.torque_nm,
+        *msg.raw_force_n, *msg.raw_torque_nm, msg.wrench_stamp,
+    )  # fmt: skip
+    off = HEADER_SIZE + _STATE_FIXED.size
+    block = np.frombuffer(buf, dtype="<f8", count=5 * n, offset=off).reshape(5, n)
+    block[0] = msg.position_rad
+    block[1] = msg.velocity_radps
+    block[2] = msg.effort_nm
+    block[3] = msg.temperature_c
+    block[4] = msg.sent_rad
+    off += 40 * n
+    np.frombuffer(buf, dtype="<u4", count=n, offset=off)[:] = msg.error_flags
+    off += 4 * n
+    if truth is not None:
+        fell = (truth.fell or "").encode("utf-8")[:62]
+        _TRUTH.pack_into(
+            buf, off, *truth.push_n, truth.tip_x, truth.tip_z, truth.cop_x, truth.cop_y,
+            truth.normal_force_n, truth.cop_margin_m, truth.trunk_tilt_deg,
+            truth.bar_internal_n, truth.support & 0xFF, len(fell) if truth.fell is not None
+            else 255, fell,
+        )  # fmt: skip
+    return bytes(buf)
+
+
+def decode_state(buf: bytes | bytearray | memoryview, n: int) -> tuple[Header, State]:
+    """Header and body of a STATE message of ``n`` joints.
+
+    Raises:
+        MessageError: wrong size, magic, schema, version or joint count; an unknown mode or
+            lifecycle code.
+    """
+    h = _header(buf, STATE)
+    if h.count != n:
+        raise MessageError(f"state of {h.count} joints; this robot has {n}")
+    truth = bool(h.flags & FLAG_TRUTH)
+    if h.flags & ~FLAG_TRUTH:
+        raise MessageError(f"state: unknown flags 0x{h.flags:04x}")
+    _expect_size(buf, state_size(n, truth), "state")
+    v = _STATE_FIXED.unpack_from(buf, HEADER_SIZE)
+    mode, lifecycle = v[1], v[2]
+    if mode >= len(MODES) or lifecycle >= len(LIFECYCLES):
+        raise MessageError(f"state: unknown mode {mode} or lifecycle {lifecycle}")
+    off = HEADER_SIZE + _STATE_FIXED.size
+    block = np.frombuffer(buf, dtype="<f8", count=5 * n, offset=off).reshape(5, n)
+    off += 40 * n
+    flags = np.frombuffer(buf, dtype="<u4", count=n, offset=off).astype(np.uint32)
+    off += 4 * n
+    msg = State(
+        n, v[0], MODES[mode], LIFECYCLES[lifecycle], v[4], v[5],
+        np.array(v[6:9]), np.array(v[9:12]), np.array(v[12:15]), np.array(v[15:18]), v[18],
+        block[0].astype(np.float64), block[1].astype(np.float64),
+        block[2].astype(np.float64), block[3].astype(np.float64),
+        block[4].astype(np.float64), flags,
+    )  # fmt: skip
+    if truth:
+        t = _TRUTH.unpack_from(buf, off)
+        fell_len = t[12]
+        if fell_len != 255 and fell_len > 62:
+            raise MessageError(f"state: truth text length {fell_len} > 62")
+        try:
+            fell = None if fell_len == 255 else bytes(t[13][:fell_len]).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise MessageError(f"state: truth text is not UTF-8: {exc}") from None
+        msg.truth = Truth(
+            np.array(t[0:3]), tip_x=t[3], tip_z=t[4], cop_x=t[5], cop_y=t[6],
+            normal_force_n=t[7], cop_margin_m=t[8], trunk_tilt_deg=t[9], bar_internal_n=t[10],
+            support=t[11], fell=fell,
+        )  # fmt: skip
+    return h, msg
+
+
+# --------------------------------------------------------------------------------- COMMAND
+
+
+@dataclass(slots=True)
+class Command:
+    """One COMMAND message: joint goals (rad, description order).
+
+    Attributes:
+        goal_rad: the goals the brain asks for (the body's safety stage limits them).
+        state_seq, state_stamp: seq and stamp of the STATE this answers (the body's round
+            trip is its clock now minus ``state_stamp``).
+    """
+
+    goal_rad: FloatArray
+    state_seq: int = 0
+    state_stamp: float = math.nan
+
+
+def command_size(n: int) -> int:
+    """Bytes of a COMMAND message of ``n`` joints."""
+    return HEADER_SIZE + _COMMAND_FIXED.size + 8 * n
+
+
+def encode_command(msg: Command, seq: int, stamp: float) -> bytes:
+    """The bytes of ``msg``."""
+    n = len(msg.goal_rad)
+    buf = bytearray(command_size(n))
+    HEADER.pack_into(buf, 0, MAGIC, COMMAND, VERSION, 0, n, seq & 0xFFFFFFFF, stamp)
+    _COMMAND_FIXED.pack_into(buf, HEADER_SIZE, msg.state_seq & 0xFFFFFFFF, 0, msg.state_stamp)
+    off = HEADER_SIZE + _COMMAND_FIXED.size
+    np.frombuffer(buf, dtype="<f8", count=n, offset=off)[:] = msg.goal_rad
+    return bytes(buf)
+
+
+def decode_command(buf: bytes | bytearray | memoryview, n: int) -> tuple[Header, Command]:
+    """Header and body of a COMMAND of ``n`` joints.
+
+    Raises:
+        MessageError: wrong size, magic, schema, version or joint count, unknown flags, or a
+            goal that is not finite.
+    """
+    h = _header(buf, COMMAND)
+    if h.count != n:
+        raise MessageError(f"command of {h.count} joints; this robot has {n}")
+    if h.flags:
+        raise MessageError(f"command: unknown flags 0x{h.flags:04x}")
+    _expect_size(buf, command_size(n), "command")
+    state_seq, _reserved, state_stamp = _COMMAND_FIXED.unpack_from(buf, HEADER_SIZE)
+    off = HEADER_SIZE + _COMMAND_FIXED.size
+    goal = np.frombuffer(buf, dtype="<f8", count=n, offset=off).astype(np.float64)
+    if not np.all(np.isfinite(goal)):
+        bad = np.flatnonzero(~np.isfinite(goal)).tolist()
+        raise MessageError(f"command: non-finite goal at joint index {bad}")
+    return h, Command(goal, state_seq, state_stamp)
+
+
+# ------------------------------------------------------------------------------- TELEMETRY
+
+
+def columns_crc(columns: tuple[str, ...]) -> int:
+    """CRC-32 of the column names (comma-joined UTF-8): a receiver checks it knows the layout."""
+    return zlib.crc32(",".join(columns).encode("utf-8"))
+
+
+def encode_telemetry(values: FloatArray, crc: int, seq: int, stamp: float) -> bytes:
+    """A TELEMETRY message: one trace row ``values`` of the layout whose CRC is ``crc``."""
+    n = len(values)
+    if n > MAX_VALUES:
+        raise ValueError(f"telemetry of {n} values; at most {MAX_VALUES}")
+    buf = bytearray(HEADER_SIZE + _TELEMETRY_FIXED.size + 8 * n)
+    HEADER.pack_into(buf, 0, MAGIC, TELEMETRY, VERSION, 0, n, seq & 0xFFFFFFFF, stamp)
+    _TELEMETRY_FIXED.pack_into(buf, HEADER_SIZE, crc, 0)
+    off = HEADER_SIZE + _TELEMETRY_FIXED.size
+    np.frombuffer(buf, dtype="<f8", count=n, offset=off)[:] = values
+    return bytes(buf)
+
+
+def decode_telemetry(
+    buf: bytes | bytearray | memoryview, crc: int | None = None
+) -> tuple[Header, int, FloatArray]:
+    """Header, column CRC and values of a TELEMETRY message (values may be NaN).
+
+    Raises:
+        MessageError: wrong size, magic, schema or version; more than :data:`MAX_VALUES`; a
+            column CRC other than ``crc`` (when given).
+    """
+    h = _header(buf, TELEMETRY)
+    if h.count > MAX_VALUES:
+        raise MessageError(f"telemetry of {h.count} values; at most {MAX_VALUES}")
+    _expect_size(buf, HEADER_SIZE + _TELEMETRY_FIXED.size + 8 * h.count, "telemetry")
+    got_crc, _ = _TELEMETRY_FIXED.unpack_from(buf, HEADER_SIZE)
+    if crc is not None and got_crc != crc:
+        raise MessageError(f"telemetry columns 0x{got_crc:08x}, expected 0x{crc:08x}")
+    off = HEADER_SIZE + _TELEMETRY_FIXED.size
+    values = np.frombuffer(buf, dtype="<f8", count=h.count, offset=off).astype(np.float64)
+    return h, got_crc, values
+
+
+# ---------------------------------------------------------------------------------- HEALTH
+
+
+def encode_health(role: str, mode: str, values: dict[str, float], seq: int, stamp: float) -> bytes:
+    """A HEALTH message of ``role`` (index in keys.ROLES) with :data:`HEALTH_FIELDS` values
+    (missing ones NaN)."""
+    from robot_runtime.transport.keys import ROLES
+
+    n = len(HEALTH_FIELDS)
+    buf = bytearray(HEADER_SIZE + _ACK_FIXED.size + 8 * n)
+    HEADER.pack_into(buf, 0, MAGIC, HEALTH, VERSION, 0, n, seq & 0xFFFFFFFF, stamp)
+    _ACK_FIXED.pack_into(buf, HEADER_SIZE, ROLES.index(role), MODE_CODE[mode], 0)
+    off = HEADER_SIZE + _ACK_FIXED.size
+    arr = np.frombuffer(buf, dtype="<f8", count=n, offset=off)
+    for i, name in enumerate(HEALTH_FIELDS):
+        arr[i] = float(values.get(name, math.nan))
+    return bytes(buf)
+
+
+def decode_health(buf: bytes | bytearray | memoryview) -> tuple[Header, str, str, dict[str, float]]:
+    """Header, role, mode and values of a HEALTH message.
+
+    Raises:
+        MessageError: wrong size, magic, schema, version, field count, role or mode.
+    """
+    from robot_runtime.transport.keys import ROLES
+
+    h = _header(buf, HEALTH)
+    n = len(HEALTH_FIELDS)
+    if h.count != n:
+        raise MessageError(f"health of {h.count} values; version {VERSION} has {n}")
+    _expect_size(buf, HEADER_SIZE + _ACK_FIXED.size + 8 * n, "health")
+    role, mode, _ = _ACK_FIXED.unpack_from(buf, HEADER_SIZE)
+    if role >= len(ROLES) or mode >= len(MODES):
+        raise MessageError(f"health: unknown role {role} or mode {mode}")
+    off = HEADER_SIZE + _ACK_FIXED.size
+    arr = np.frombuffer(buf, dtype="<f8", count=n, offset=off)
+    return h, ROLES[role], MODES[mode], dict(zip(HEALTH_FIELDS, arr.tolist(), strict=True))
+
+
+# ------------------------------------------------------------------------ ACK and REQUEST
+
+
+def _encode_text(schema: int, ok: bool, text: str, seq: int, stamp: float) -> bytes:
+    data = text.encode("utf-8")
+    if len(data) > MAX_TEXT:
+        data = data[: MAX_TEXT - 3] + b"..."
+    buf = bytearray(HEADER_SIZE + _ACK_FIXED.size + len(data))
+    HEADER.pack_into(buf, 0, MAGIC, schema, VERSION, 0, len(data), seq & 0xFFFFFFFF, stamp)
+    _ACK_FIXED.pack_into(buf, HEADER_SIZE, 1 if ok else 0, 0, 0)
+    buf[HEADER_SIZE + _ACK_FIXED.size :] = data
+    return bytes(buf)
+
+
+def _decode_text(buf: bytes | bytearray | memoryview, schema: int) -> tuple[Header, bool, str]:
+    h = _header(buf, schema)
+    if h.count > MAX_TEXT:
+        raise MessageError(f"{SCHEMA_NAMES[schema]}: {h.count} text bytes; at most {MAX_TEXT}")
+    _expect_size(buf, HEADER_SIZE + _ACK_FIXED.size + h.count, SCHEMA_NAMES[schema])
+    ok, _, _ = _ACK_FIXED.unpack_from(buf, HEADER_SIZE)
+    if ok > 1:
+        raise MessageError(f"{SCHEMA_NAMES[schema]}: ok flag {ok}")
+    try:
+        text = bytes(buf[HEADER_SIZE + _ACK_FIXED.size :]).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MessageError(f"{SCHEMA_NAMES[schema]}: text is not UTF-8: {exc}") from None
+    return h, bool(ok), text
+
+
+def encode_ack(ok: bool, text: str, seq: int = 0, stamp: float = 0.0) -> bytes:
+    """A service's reply: ``ok`` and words (a JSON object for ``status``)."""
+    return _encode_text(ACK, ok, text, seq, stamp)
+
+
+def decode_ack(buf: bytes | bytearray | memoryview) -> tuple[Header, bool, str]:
+    """Header, ok flag and text of an ACK."""
+    return _decode_text(buf, ACK)
+
+
+def encode_request(args: str = "", seq: int = 0, stamp: float = 0.0) -> bytes:
+    """A service call's payload: arguments as text (a JSON object, or empty)."""
+    return _encode_text(REQUEST, True, args, seq, stamp)
+
+
+def decode_request(buf: bytes | bytearray | memoryview) -> tuple[Header, str]:
+    """Header and argument text of a REQUEST."""
+    h, _ok, text = _decode_text(buf, REQUEST)
+    return h, text
