@@ -38,6 +38,17 @@ def _duration(text: str) -> float:
     return value
 
 
+def _positive_ms(text: str) -> float:
+    """A positive, finite number of milliseconds from the command line."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of milliseconds") from None
+    if not (value > 0.0 and value < 1e7):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be > 0 and finite (ms)")
+    return value
+
+
 def _seed(text: str) -> int:
     try:
         value = int(text)
@@ -91,6 +102,18 @@ def _parser() -> argparse.ArgumentParser:
         help="pace the loop to wall-clock time (physics sim scenarios)",
     )
     sim.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    sim.add_argument(
+        "--split",
+        action="store_true",
+        help="physics sim scenarios: run the body (HAL and physics) as a separate process and "
+        "the brain here, over zenoh on a free loopback port, paced in real time",
+    )
+    sim.add_argument(
+        "--cmd-timeout-ms",
+        type=_positive_ms,
+        metavar="MS",
+        help="with --split: the body's command watchdog (default 100 ms)",
+    )
 
     emu = sub.add_parser(
         "emulate",
@@ -183,7 +206,41 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     sub.add_parser("configs", help="list the robots, controllers and scenarios found")
+    _add_remote_parsers(sub)
     return parser
+
+
+def _add_remote_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``body``, ``brain`` and the service commands (``robot_runtime.remote``)."""
+    from robot_runtime.remote import brain_cli
+    from robot_runtime.remote.body_cli import add_body_arguments
+
+    body = sub.add_parser(
+        "body",
+        help="run the body (HAL, safety, physics in simulation) and serve it over zenoh",
+        description="Run the body next to the robot: publish its STATE each cycle, apply "
+        "the brain's commands through the safety stage and the command watchdog, serve "
+        "enable/disable/estop/clear_estop/tare/status.",
+    )
+    add_body_arguments(body)
+    brain = sub.add_parser(
+        "brain",
+        help="run the controller against a body over zenoh and write what sim writes",
+        description="Connect to the body at --connect, run the scenario's controller on it "
+        "(the body paces the loop), write summary.json (with a link section), the trace and "
+        "the plots into --out. Exit 1 when the body goes away.",
+    )
+    brain_cli.add_brain_arguments(brain)
+    helps = {
+        "enable": "enable the body (re-arms from the measured positions)",
+        "disable": "disable the body (torque off)",
+        "estop": "e-stop the body (torque off, latched)",
+        "clear-estop": "clear the body's latched e-stop (torque stays off until enable)",
+        "tare": "tare the body's F/T sensor",
+        "status": "print the body's status (JSON)",
+    }
+    for name, text in helps.items():
+        brain_cli.add_service_arguments(sub.add_parser(name, help=text, description=text))
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -211,7 +268,19 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             str(out), "", None, f"cannot create the output folder: {exc.strerror}"
         ) from exc
     if scenario.backend == "mujoco":
+        if args.split:
+            from robot_runtime.remote.brain_cli import run_split
+
+            return run_split(args, scenario, description, params, out)
         return _run_session(args, scenario, description, params, out)
+    if args.split:
+        raise ConfigError(
+            scenario.source,
+            "scenario.backend",
+            scenario.backend,
+            "--split needs a physics-sim "
+            "(mujoco) scenario: the paper's ideal body has no separate process",
+        )
 
     show = not args.quiet and sys.stderr.isatty()
 
@@ -555,8 +624,51 @@ def _cmd_configs(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+_SERVICE_COMMANDS = ("enable", "disable", "estop", "clear-estop", "tare", "status")
+
+
+def _cmd_body(args: argparse.Namespace) -> int:
+    from robot_runtime.errors import LinkError
+    from robot_runtime.remote.body_cli import one_line, run_body
+
+    try:
+        return run_body(args)
+    except LinkError as exc:  # a port in use, an unbindable endpoint: bad input
+        print(f"robot-runtime: error: {one_line(exc)}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _cmd_brain(args: argparse.Namespace) -> int:
+    from robot_runtime.remote.brain_cli import cmd_brain
+
+    return cmd_brain(args)
+
+
+def _cmd_service(args: argparse.Namespace) -> int:
+    from robot_runtime.remote.brain_cli import cmd_service
+
+    return cmd_service(args)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``robot-runtime`` console script; returns the exit status."""
+    """Entry point of the ``robot-runtime`` console script; returns the exit status.
+
+    From the command line (``argv`` is ``None``), a command that opened a zenoh session
+    ends the process with :func:`os._exit` once its output is flushed: during the
+    interpreter's teardown zenoh's own threads sometimes abort the process ("FATAL: exception
+    not rethrown", SIGABRT), which would replace the command's exit status.
+    """
+    status = _main(argv)
+    if argv is None and "zenoh" in sys.modules:
+        import os
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    return status
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     try:
         commands = {
@@ -566,7 +678,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             "bus-doctor": _cmd_bus_doctor,
             "calibrate": _cmd_calibrate,
             "configs": _cmd_configs,
+            "body": _cmd_body,
+            "brain": _cmd_brain,
         }
+        if args.command in _SERVICE_COMMANDS:
+            return _cmd_service(args)
         return commands[args.command](args)
     except ConfigError as exc:
         print(f"robot-runtime: error: {exc}", file=sys.stderr)

@@ -26,13 +26,14 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from robot_runtime.body import Body, Observation
+from robot_runtime.body import BodyEvent, Observation
 from robot_runtime.control.paper import PaperController, StepRecord
 from robot_runtime.control.params import ControllerParams
 from robot_runtime.control.whole_body import WholeBodyMap
 from robot_runtime.description import RobotDescription
 from robot_runtime.errors import CommunicationError, ControlError, HalError
 from robot_runtime.model.sagittal import SagittalModel
+from robot_runtime.safety import SafetyStage
 
 FloatArray = NDArray[np.float64]
 
@@ -70,6 +71,31 @@ class TruthSample:
     tip_x: float = math.nan
     tip_z: float = math.nan
     fell: str | None = None
+
+
+class _Named(Protocol):
+    @property
+    def name(self) -> str: ...
+
+
+class LoopBody(Protocol):
+    """What the loop needs of a body: :class:`robot_runtime.body.Body` in one process, or the
+    brain's ``RemoteBody`` over the link (same calls, same units, same safe states)."""
+
+    @property
+    def safety(self) -> SafetyStage: ...
+    @property
+    def sensor(self) -> _Named: ...
+    @property
+    def events(self) -> list[BodyEvent]: ...
+
+    def configure(self, t: float = ...) -> None: ...
+    def enable(self, t: float = ...) -> None: ...
+    def read(self, t: float = ...) -> Observation: ...
+    def write(self, requested_rad: FloatArray, dt: float) -> FloatArray: ...
+    def hold(self, t: float, reason: str) -> None: ...
+    def disable(self, t: float = ..., reason: str = ...) -> None: ...
+    def estop(self, t: float = ..., reason: str = ...) -> None: ...
 
 
 class Plant(Protocol):
@@ -220,7 +246,7 @@ def trace_columns(joint_names: tuple[str, ...]) -> tuple[str, ...]:
 def run_closed_loop(
     description: RobotDescription,
     params: ControllerParams,
-    body: Body,
+    body: LoopBody,
     plant: Plant,
     mount: SensorMount,
     duration_s: float,
@@ -331,7 +357,7 @@ def _loop(
     ctrl: PaperController,
     wb: WholeBodyMap,
     est: BarForceEstimator,
-    body: Body,
+    body: LoopBody,
     plant: Plant,
     trace: FloatArray,
     q_req: FloatArray,

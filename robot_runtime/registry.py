@@ -31,6 +31,15 @@ FT_SENSORS: dict[str, tuple[str, str]] = {
 }
 
 
+#: the sim backend's operator-profile parser: ``f(table, *, seed, envelope_n)``
+OPERATOR_PARSER = ("sim_backend.operator", "parse_operator")
+
+
+def operator_parser() -> Callable[..., Any]:
+    """The parser of a scenario's ``[operator]`` table (who pushes the simulated bar)."""
+    return _import("operator parser", {"sim": OPERATOR_PARSER}, "sim")
+
+
 def servo_bus_driver(kind: str) -> Callable[..., Any]:
     """The factory of the servo-bus driver for hardware ``kind`` (errors as
     :func:`body_backend`)."""

@@ -140,19 +140,27 @@ def build_config(settings: LinkSettings) -> zenoh.Config:
     else:
         config = zenoh.Config()
         source = "<defaults>"
-    _insert(config, "mode", "peer", source, keep=settings.config_file is not None)
+    # A side that only connects is a client: the body (a peer) routes between its clients,
+    # so a dashboard connected to the body sees the brain's telemetry (peers do not forward
+    # each other's traffic).
+    mode = "client" if settings.connect and not settings.listen else "peer"
+    _insert(config, "mode", mode, source, keep=settings.config_file is not None)
     _insert(config, "scouting/multicast/enabled", False, source)
     _insert(config, "scouting/gossip/enabled", False, source)
     _insert(config, "transport/link/tx/lease", settings.lease_ms, source)
     if settings.listen or settings.config_file is None:
         _insert(config, "listen/endpoints", list(settings.listen), source)
+    elif config.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
+        # a file naming no listen endpoint would get zenoh's default (every interface)
+        _insert(config, "listen/endpoints", [], source)
     if settings.connect or settings.config_file is None:
         _insert(config, "connect/endpoints", list(settings.connect), source)
-    if settings.connect:
-        _insert(config, "connect/timeout_ms", settings.connect_timeout_ms, source)
-        _insert(config, "connect/exit_on_failure", True, source)
     if settings.config_file is not None:
         _check_file_endpoints(config, source)
+    # endpoints from the file (e.g. tls/ ones of a secure set) get the same bounded connect
+    if settings.connect or _endpoints(config, "connect/endpoints"):
+        _insert(config, "connect/timeout_ms", settings.connect_timeout_ms, source)
+        _insert(config, "connect/exit_on_failure", True, source)
     return config
 
 
@@ -167,17 +175,21 @@ def _insert(config: zenoh.Config, key: str, value: Any, source: str, keep: bool 
         raise ConfigError(source, key, value, f"zenoh refused it: {exc}") from None
 
 
+def _endpoints(config: zenoh.Config, key: str) -> list[str]:
+    try:
+        value = json.loads(config.get_json(key))
+    except Exception:
+        return []
+    endpoints = value if isinstance(value, list) else []
+    if isinstance(value, dict):  # per-mode form: {peer: [...], router: [...]}
+        endpoints = [e for v in value.values() if isinstance(v, list) for e in v]
+    return [str(e) for e in endpoints]
+
+
 def _check_file_endpoints(config: zenoh.Config, source: str) -> None:
     for key in ("listen/endpoints", "connect/endpoints"):
-        try:
-            value = json.loads(config.get_json(key))
-        except Exception:
-            continue
-        endpoints = value if isinstance(value, list) else []
-        if isinstance(value, dict):  # per-mode form: {peer: [...], router: [...]}
-            endpoints = [e for v in value.values() if isinstance(v, list) for e in v]
-        for e in endpoints:
-            check_endpoint(str(e), source, key)
+        for e in _endpoints(config, key):
+            check_endpoint(e, source, key)
 
 
 def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
@@ -188,18 +200,21 @@ def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
         LinkError: an endpoint that cannot be bound or reached, in one sentence naming it.
     """
     config = build_config(settings)
+    connect = list(settings.connect) or _endpoints(config, "connect/endpoints")
     try:
         return zenoh.open(config)
     except Exception as exc:
         words = str(exc).split(" at /", 1)[0]
-        if settings.connect and "Unable to connect" in words:
-            where = ", ".join(settings.connect)
+        if connect and "Unable to connect" in words:
+            where = ", ".join(connect)
+            hint = "is the body running and listening on it?"
+            if any(e.startswith("tls/") for e in connect):
+                hint += " does the body accept our certificate, user and password?"
             raise LinkError(
                 where,
-                f"{who}: nothing answers there after {settings.connect_timeout_ms} ms "
-                "(is the body running and listening on it?)",
+                f"{who}: nothing answers there after {settings.connect_timeout_ms} ms ({hint})",
             ) from None
-        where = ", ".join(settings.listen or settings.connect) or "zenoh"
+        where = ", ".join(settings.listen or connect) or "zenoh"
         raise LinkError(where, f"{who}: zenoh could not open the session: {words}") from None
 
 

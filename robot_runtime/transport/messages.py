@@ -6,14 +6,14 @@ Every message is a 20-byte header and a fixed little-endian body::
     0      2     magic  b"RR"
     2      1     schema (STATE 1, COMMAND 2, TELEMETRY 3, HEALTH 4, ACK 5, REQUEST 6)
     3      1     version of that schema's body (all 1 today)
-    4      2     flags (bit 0: STATE carries a simulator truth block)
+    4      2     flags (bit 0: STATE carries a simulator truth block; any other bit is unknown)
     6      2     count: joints (STATE, COMMAND), values (TELEMETRY, HEALTH), bytes (ACK, REQUEST)
     8      4     seq: the sender's sequence number of this key (wraps at 2**32)
     12     8     stamp: the sender's monotonic clock when it sent (s; comparable only on one host)
 
 The body's size is a function of the schema, the count and the flags, and decoding checks it
-exactly, then the magic, schema and version, the count against what the receiver expects, and
-that every value that will be applied is finite.  Anything else raises :class:`MessageError`:
+exactly, then the magic, schema, version and flags, the count against what the receiver expects,
+and that every value that will be applied is finite.  Anything else raises :class:`MessageError`:
 the receiver counts it and drops it, it is never applied.
 
 Encoding packs with :mod:`struct` and numpy views into one buffer per message (a STATE of 14
@@ -135,6 +135,21 @@ def _expect_size(buf: bytes | bytearray | memoryview, size: int, what: str) -> N
         raise MessageError(f"{what}: {len(buf)} bytes, expected {size}")
 
 
+def _expect_no_flags(h: Header) -> None:
+    # A flag this build does not know may change the body's meaning: drop the message.
+    if h.flags:
+        raise MessageError(f"{SCHEMA_NAMES[h.schema]}: unknown flags 0x{h.flags:04x}")
+
+
+def _utf8_prefix(text: str, limit: int) -> bytes:
+    """The UTF-8 bytes of ``text``, cut to at most ``limit`` bytes at a character boundary
+    (a cut inside a multi-byte character would make the receiver drop the message)."""
+    data = text.encode("utf-8")
+    if len(data) <= limit:
+        return data
+    return data[:limit].decode("utf-8", "ignore").encode("utf-8")
+
+
 # ----------------------------------------------------------------------------------- STATE
 
 
@@ -208,14 +223,41 @@ class State:
         )
 
 
+_STATE_ARRAYS = (
+    "position_rad",
+    "velocity_radps",
+    "effort_nm",
+    "temperature_c",
+    "sent_rad",
+    "error_flags",
+)
+
+
 def state_size(n: int, truth: bool) -> int:
     """Bytes of a STATE message of ``n`` joints."""
     return HEADER_SIZE + _STATE_FIXED.size + n * _STATE_PER_JOINT + (_TRUTH.size if truth else 0)
 
 
 def encode_state(msg: State, seq: int, stamp: float) -> bytes:
-    """The bytes of ``msg`` with header ``seq`` and ``stamp`` (sender's monotonic s)."""
+    """The bytes of ``msg`` with header ``seq`` and ``stamp`` (sender's monotonic s).
+
+    ``truth.fell`` longer than 62 UTF-8 bytes is cut at a character boundary.
+
+    Raises:
+        ValueError: more than :data:`MAX_JOINTS` joints, or a per-joint array whose shape is
+            not ``(n,)``.
+    """
     n = msg.n
+    if not 0 <= n <= MAX_JOINTS:
+        raise ValueError(f"state of {n} joints; at most {MAX_JOINTS}")
+    arrays: tuple[NDArray[np.generic], ...] = (
+        msg.position_rad, msg.velocity_radps, msg.effort_nm, msg.temperature_c, msg.sent_rad,
+        msg.error_flags,
+    )  # fmt: skip
+    for name, a in zip(_STATE_ARRAYS, arrays, strict=True):
+        # numpy would silently broadcast a 1-element array over every joint
+        if a.shape != (n,):
+            raise ValueError(f"state.{name}: shape {a.shape}, expected ({n},)")
     truth = msg.truth
     buf = bytearray(state_size(n, truth is not None))
     HEADER.pack_into(
@@ -238,7 +280,7 @@ def encode_state(msg: State, seq: int, stamp: float) -> bytes:
     np.frombuffer(buf, dtype="<u4", count=n, offset=off)[:] = msg.error_flags
     off += 4 * n
     if truth is not None:
-        fell = (truth.fell or "").encode("utf-8")[:62]
+        fell = _utf8_prefix(truth.fell or "", 62)
         _TRUTH.pack_into(
             buf, off, *truth.push_n, truth.tip_x, truth.tip_z, truth.cop_x, truth.cop_y,
             truth.normal_force_n, truth.cop_margin_m, truth.trunk_tilt_deg,
@@ -252,10 +294,13 @@ def decode_state(buf: bytes | bytearray | memoryview, n: int) -> tuple[Header, S
     """Header and body of a STATE message of ``n`` joints.
 
     Raises:
-        MessageError: wrong size, magic, schema, version or joint count; an unknown mode or
-            lifecycle code.
+        MessageError: wrong size, magic, schema, version or joint count (more than
+            :data:`MAX_JOINTS`, or not ``n``); unknown flags; an unknown mode or lifecycle
+            code; a truth text longer than 62 bytes or not UTF-8.
     """
     h = _header(buf, STATE)
+    if h.count > MAX_JOINTS:
+        raise MessageError(f"state of {h.count} joints; at most {MAX_JOINTS}")
     if h.count != n:
         raise MessageError(f"state of {h.count} joints; this robot has {n}")
     truth = bool(h.flags & FLAG_TRUTH)
@@ -319,8 +364,14 @@ def command_size(n: int) -> int:
 
 
 def encode_command(msg: Command, seq: int, stamp: float) -> bytes:
-    """The bytes of ``msg``."""
+    """The bytes of ``msg`` (goals are not checked here: the receiver drops a non-finite one).
+
+    Raises:
+        ValueError: more than :data:`MAX_JOINTS` goals.
+    """
     n = len(msg.goal_rad)
+    if n > MAX_JOINTS:
+        raise ValueError(f"command of {n} joints; at most {MAX_JOINTS}")
     buf = bytearray(command_size(n))
     HEADER.pack_into(buf, 0, MAGIC, COMMAND, VERSION, 0, n, seq & 0xFFFFFFFF, stamp)
     _COMMAND_FIXED.pack_into(buf, HEADER_SIZE, msg.state_seq & 0xFFFFFFFF, 0, msg.state_stamp)
@@ -333,14 +384,15 @@ def decode_command(buf: bytes | bytearray | memoryview, n: int) -> tuple[Header,
     """Header and body of a COMMAND of ``n`` joints.
 
     Raises:
-        MessageError: wrong size, magic, schema, version or joint count, unknown flags, or a
-            goal that is not finite.
+        MessageError: wrong size, magic, schema, version or joint count (more than
+            :data:`MAX_JOINTS`, or not ``n``), unknown flags, or a goal that is not finite.
     """
     h = _header(buf, COMMAND)
+    if h.count > MAX_JOINTS:
+        raise MessageError(f"command of {h.count} joints; at most {MAX_JOINTS}")
     if h.count != n:
         raise MessageError(f"command of {h.count} joints; this robot has {n}")
-    if h.flags:
-        raise MessageError(f"command: unknown flags 0x{h.flags:04x}")
+    _expect_no_flags(h)
     _expect_size(buf, command_size(n), "command")
     state_seq, _reserved, state_stamp = _COMMAND_FIXED.unpack_from(buf, HEADER_SIZE)
     off = HEADER_SIZE + _COMMAND_FIXED.size
@@ -378,10 +430,11 @@ def decode_telemetry(
     """Header, column CRC and values of a TELEMETRY message (values may be NaN).
 
     Raises:
-        MessageError: wrong size, magic, schema or version; more than :data:`MAX_VALUES`; a
-            column CRC other than ``crc`` (when given).
+        MessageError: wrong size, magic, schema or version; unknown flags; more than
+            :data:`MAX_VALUES`; a column CRC other than ``crc`` (when given).
     """
     h = _header(buf, TELEMETRY)
+    _expect_no_flags(h)
     if h.count > MAX_VALUES:
         raise MessageError(f"telemetry of {h.count} values; at most {MAX_VALUES}")
     _expect_size(buf, HEADER_SIZE + _TELEMETRY_FIXED.size + 8 * h.count, "telemetry")
@@ -416,11 +469,13 @@ def decode_health(buf: bytes | bytearray | memoryview) -> tuple[Header, str, str
     """Header, role, mode and values of a HEALTH message.
 
     Raises:
-        MessageError: wrong size, magic, schema, version, field count, role or mode.
+        MessageError: wrong size, magic, schema, version, field count, role or mode; unknown
+            flags.
     """
     from robot_runtime.transport.keys import ROLES
 
     h = _header(buf, HEALTH)
+    _expect_no_flags(h)
     n = len(HEALTH_FIELDS)
     if h.count != n:
         raise MessageError(f"health of {h.count} values; version {VERSION} has {n}")
@@ -439,7 +494,7 @@ def decode_health(buf: bytes | bytearray | memoryview) -> tuple[Header, str, str
 def _encode_text(schema: int, ok: bool, text: str, seq: int, stamp: float) -> bytes:
     data = text.encode("utf-8")
     if len(data) > MAX_TEXT:
-        data = data[: MAX_TEXT - 3] + b"..."
+        data = _utf8_prefix(text, MAX_TEXT - 3) + b"..."
     buf = bytearray(HEADER_SIZE + _ACK_FIXED.size + len(data))
     HEADER.pack_into(buf, 0, MAGIC, schema, VERSION, 0, len(data), seq & 0xFFFFFFFF, stamp)
     _ACK_FIXED.pack_into(buf, HEADER_SIZE, 1 if ok else 0, 0, 0)
@@ -449,6 +504,7 @@ def _encode_text(schema: int, ok: bool, text: str, seq: int, stamp: float) -> by
 
 def _decode_text(buf: bytes | bytearray | memoryview, schema: int) -> tuple[Header, bool, str]:
     h = _header(buf, schema)
+    _expect_no_flags(h)
     if h.count > MAX_TEXT:
         raise MessageError(f"{SCHEMA_NAMES[schema]}: {h.count} text bytes; at most {MAX_TEXT}")
     _expect_size(buf, HEADER_SIZE + _ACK_FIXED.size + h.count, SCHEMA_NAMES[schema])
@@ -468,7 +524,12 @@ def encode_ack(ok: bool, text: str, seq: int = 0, stamp: float = 0.0) -> bytes:
 
 
 def decode_ack(buf: bytes | bytearray | memoryview) -> tuple[Header, bool, str]:
-    """Header, ok flag and text of an ACK."""
+    """Header, ok flag and text of an ACK.
+
+    Raises:
+        MessageError: wrong size, magic, schema or version; unknown flags; more than
+            :data:`MAX_TEXT` bytes; an ok byte other than 0 or 1; text that is not UTF-8.
+    """
     return _decode_text(buf, ACK)
 
 
@@ -478,6 +539,10 @@ def encode_request(args: str = "", seq: int = 0, stamp: float = 0.0) -> bytes:
 
 
 def decode_request(buf: bytes | bytearray | memoryview) -> tuple[Header, str]:
-    """Header and argument text of a REQUEST."""
+    """Header and argument text of a REQUEST.
+
+    Raises:
+        MessageError: as :func:`decode_ack`.
+    """
     h, _ok, text = _decode_text(buf, REQUEST)
     return h, text

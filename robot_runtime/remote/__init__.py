@@ -1,0 +1,1 @@
+"""The remote brain over zenoh: the body node next to the robot, its watchdog and event log."""

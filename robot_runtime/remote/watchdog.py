@@ -1,0 +1,322 @@
+"""The body's watchdog: which mode the body is in, as a pure function of requests and time.
+
+No clock is read here and nothing is sent: every input carries its time ``now`` (s, one
+monotonic clock, the one the caller stamps command arrivals with), and the body node turns
+the mode into device actions.  Modes (:data:`robot_runtime.transport.messages.MODES`)::
+
+    inactive --enable--> rearm --ramp done--> active
+        ^                  |  \\                 |
+        |                  |   +--- no command for cmd_timeout, brain lost, sensor fault
+        |                  v                    v
+        +---disable---- hold --relax_after--> relaxed
+    any --estop--> estop (latched) --clear_estop--> inactive
+    any but estop --device fault--> fault --enable (the node recovers the devices first)--> rearm
+
+* Not enabled (inactive, hold, relaxed, estop, fault): commands are ignored and counted.
+* ``enable`` re-arms from the measured positions: the goal sent is
+  ``hold + a * (cmd - hold)`` with ``a`` rising linearly from 0 (first command after the
+  enable) to 1 over ``rearm_ramp_s``; then ``active`` (event ``rearmed``).
+* A hold never resumes by itself when commands come back: only an explicit enable re-arms.
+* In ``relaxed``, ``relax_action`` says what the body does: ``torque_off`` (limp) or
+  ``relax`` (torque on, goals following the measured positions: compliant, no stiffness).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+INACTIVE = "inactive"
+ACTIVE = "active"
+HOLD = "hold"
+RELAXED = "relaxed"
+ESTOP = "estop"
+FAULT = "fault"
+REARM = "rearm"
+
+#: Modes in which the brain's commands drive the joints.
+DRIVEN = (REARM, ACTIVE)
+#: Modes in which the servos' torque is off.
+TORQUE_OFF_MODES = (INACTIVE, ESTOP, FAULT)
+RELAX_ACTIONS = ("torque_off", "relax")
+#: Every event name the watchdog emits (``started``/``stopped`` come from the node).
+EVENTS = (
+    "enabled",
+    "rearmed",
+    "watchdog_hold",
+    "brain_lost",
+    "brain_present",
+    "relaxed",
+    "disabled",
+    "estop",
+    "estop_cleared",
+    "fault",
+    "sensor_fault",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class WatchdogConfig:
+    """Watchdog settings.
+
+    Attributes:
+        cmd_timeout_ms: a driven body holds when no fresh valid command came for this long
+            (ms, > 0).
+        relax_after_ms: a hold becomes ``relaxed`` after this long (ms, >= 0).
+        relax_action: ``"torque_off"`` or ``"relax"`` (see the module docstring).
+        rearm_ramp_s: duration of the ramp from the measured positions to the brain's goals
+            after an enable (s, > 0).
+    """
+
+    cmd_timeout_ms: float = 100.0
+    relax_after_ms: float = 1000.0
+    relax_action: str = "torque_off"
+    rearm_ramp_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check("cmd_timeout_ms", self.cmd_timeout_ms, strict=True)
+        _check("relax_after_ms", self.relax_after_ms, strict=False)
+        _check("rearm_ramp_s", self.rearm_ramp_s, strict=True)
+        if self.relax_action not in RELAX_ACTIONS:
+            raise ValueError(
+                f"watchdog: relax_action must be one of {', '.join(RELAX_ACTIONS)}, "
+                f"got {self.relax_action!r}"
+            )
+
+
+def _check(name: str, value: float, strict: bool) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"watchdog: {name} must be a number, got {value!r}")
+    if not math.isfinite(value) or value < 0.0 or (strict and value == 0.0):
+        bound = "> 0" if strict else ">= 0"
+        raise ValueError(f"watchdog: {name} must be finite and {bound}, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    """One thing the watchdog did: event name, reason in words, the mode after it, the mode
+    before it (equal when the event changed no mode), and when (s)."""
+
+    event: str
+    reason: str
+    mode: str
+    previous: str
+    now: float
+
+    @property
+    def changed(self) -> bool:
+        """The event changed the mode."""
+        return self.mode != self.previous
+
+
+class Watchdog:
+    """The mode state machine (see the module docstring).
+
+    Requests (:meth:`enable`, :meth:`disable`, :meth:`estop`, :meth:`clear_estop`) return
+    ``(ok, words)`` for the service's reply.  Every change is queued as a :class:`Transition`
+    and handed out by the next :meth:`step`.
+
+    Attributes:
+        mode: the current mode.
+        ignored: commands that arrived while not enabled (``command_ignored``).
+        holds: holds entered from a driven mode (``watchdog_hold`` and ``brain_lost``).
+        relaxes: holds that became ``relaxed``.
+        estop_reason, fault_reason: why the e-stop or the fault was entered (``None``: not).
+    """
+
+    def __init__(self, config: WatchdogConfig) -> None:
+        self.config = config
+        self.mode = INACTIVE
+        self.ignored = 0
+        self.holds = 0
+        self.relaxes = 0
+        self.estop_reason: str | None = None
+        self.fault_reason: str | None = None
+        self.brain_present = False
+        self._timeout_s = config.cmd_timeout_ms * 1e-3
+        self._relax_s = config.relax_after_ms * 1e-3
+        self._enabled_at = -math.inf
+        self._last_cmd = -math.inf
+        self._ramp_start = math.nan
+        self._hold_since = math.nan
+        self._pending: list[Transition] = []
+        self._out: list[Transition] = []
+
+    # ------------------------------------------------------------------------- queries
+
+    @property
+    def has_goal(self) -> bool:
+        """A command arrived since the last enable (the ramp has started)."""
+        return math.isfinite(self._ramp_start)
+
+    def ramp(self, now: float) -> float:
+        """The fraction ``a`` of the re-arm ramp at ``now`` (0 before the first command after
+        an enable, 1 once ``active``)."""
+        if self.mode == ACTIVE:
+            return 1.0
+        if self.mode != REARM or not self.has_goal:
+            return 0.0
+        return min(1.0, max(0.0, (now - self._ramp_start) / self.config.rearm_ramp_s))
+
+    def command_age_s(self, now: float) -> float:
+        """Seconds since the last command applied (inf: none)."""
+        return now - self._last_cmd
+
+    def can_enable(self) -> tuple[bool, str]:
+        """Whether :meth:`enable` would be accepted, with the reason if not."""
+        if self.mode == ESTOP:
+            return False, (
+                f"refused: the e-stop is latched ({self.estop_reason}); call clear_estop first"
+            )
+        return True, ""
+
+    # ------------------------------------------------------------------------ requests
+
+    def enable(self, now: float, reason: str = "operator enabled") -> tuple[bool, str]:
+        """Re-arm from the measured positions (the caller has re-synced to them)."""
+        ok, why = self.can_enable()
+        if not ok:
+            return ok, why
+        if self.mode in DRIVEN:
+            return True, f"already enabled ({self.mode})"
+        was = self.mode
+        self.fault_reason = None
+        self._enabled_at = now
+        self._ramp_start = math.nan
+        self._to(
+            REARM,
+            "enabled",
+            f"{reason} (from {was}): ramping from the measured positions to the brain's "
+            f"goals over {self.config.rearm_ramp_s:g} s",
+            now,
+        )
+        return True, (
+            f"enabled: re-arming from the measured positions over {self.config.rearm_ramp_s:g} s"
+        )
+
+    def disable(self, now: float, reason: str = "operator disabled") -> tuple[bool, str]:
+        """Torque off; commands ignored until the next enable.  The e-stop stays latched."""
+        if self.mode == ESTOP:
+            return True, "torque is off; the e-stop stays latched (clear_estop to unlatch)"
+        if self.mode == INACTIVE:
+            return True, "already disabled"
+        self._to(INACTIVE, "disabled", f"{reason} (from {self.mode}): torque off", now)
+        return True, "disabled: torque off"
+
+    def estop(self, now: float, reason: str = "operator e-stop") -> tuple[bool, str]:
+        """Torque off at once, latched until :meth:`clear_estop`."""
+        if self.mode == ESTOP:
+            return True, f"the e-stop was already latched ({self.estop_reason})"
+        self.estop_reason = reason
+        self._to(ESTOP, "estop", f"{reason} (from {self.mode}): torque off, latched", now)
+        return True, "e-stop latched: torque off"
+
+    def clear_estop(self, now: float) -> tuple[bool, str]:
+        """Unlatch the e-stop: ``inactive`` (torque stays off until an enable)."""
+        if self.mode != ESTOP:
+            return True, f"no e-stop latched (mode {self.mode})"
+        was = self.estop_reason
+        self.estop_reason = None
+        self._to(INACTIVE, "estop_cleared", f"e-stop cleared (was: {was}); torque stays off", now)
+        return True, "e-stop cleared: inactive, enable to re-arm"
+
+    # -------------------------------------------------------------------------- inputs
+
+    def command(self, now: float) -> bool:
+        """A fresh valid command arrived at ``now``; ``True`` if it is to be applied (rearm,
+        active), else it is counted as ignored."""
+        if self.mode not in DRIVEN:
+            self.ignored += 1
+            return False
+        self._last_cmd = now
+        if not self.has_goal:
+            self._ramp_start = max(now, self._enabled_at)
+        return True
+
+    def brain(self, alive: bool, now: float) -> None:
+        """The brain's presence token appeared (``alive``) or went away."""
+        if alive == self.brain_present:
+            return
+        self.brain_present = alive
+        if alive:
+            self._event("brain_present", "the brain's presence token appeared", now)
+        elif self.mode in DRIVEN:
+            self._hold(now, "brain_lost", "the brain's presence token went away")
+        else:
+            self._event("brain_lost", f"the brain's presence token went away ({self.mode})", now)
+
+    def fault(self, now: float, reason: str) -> None:
+        """A servo-bus fault: torque off, ``fault`` until an enable recovers the devices."""
+        if self.mode == FAULT:
+            return
+        self.fault_reason = reason
+        if self.mode == ESTOP:
+            self._event("fault", f"{reason} (while e-stopped)", now)
+            return
+        self._to(FAULT, "fault", f"{reason} (from {self.mode}): torque off", now)
+
+    def sensor_fault(self, now: float, reason: str) -> None:
+        """An F/T sensor fault: a driven body holds (the servos are fine)."""
+        if self.mode in DRIVEN:
+            self._hold(now, "sensor_fault", reason)
+        else:
+            self._event("sensor_fault", f"{reason} ({self.mode})", now)
+
+    # ---------------------------------------------------------------------------- time
+
+    def step(self, now: float) -> list[Transition]:
+        """Apply the timeouts at ``now``; returns the transitions since the last step (the
+        list is reused by the next call: read it before)."""
+        mode = self.mode
+        if mode in DRIVEN:
+            ref = max(self._last_cmd, self._enabled_at)
+            if now - ref > self._timeout_s:
+                what = "since the enable" if self._last_cmd < self._enabled_at else ""
+                self._hold(
+                    now,
+                    "watchdog_hold",
+                    f"no valid command for {(now - ref) * 1e3:.0f} ms {what}".rstrip()
+                    + f" (timeout {self.config.cmd_timeout_ms:g} ms): holding the measured "
+                    "positions",
+                )
+            elif (
+                mode == REARM
+                and self.has_goal
+                and now - self._ramp_start >= self.config.rearm_ramp_s
+            ):
+                self._to(ACTIVE, "rearmed", "ramp done: following the brain's goals", now)
+        elif mode == HOLD and now - self._hold_since >= self._relax_s:
+            self.relaxes += 1
+            if self.config.relax_action == "torque_off":
+                action = "torque off (relax_action torque_off)"
+            else:
+                action = (
+                    "torque on, goals follow the measured positions: compliant (relax_action relax)"
+                )
+            self._to(
+                RELAXED,
+                "relaxed",
+                f"held {(now - self._hold_since) * 1e3:.0f} ms "
+                f"(relax_after {self.config.relax_after_ms:g} ms): {action}",
+                now,
+            )
+        out = self._out
+        out.clear()
+        if self._pending:
+            out.extend(self._pending)
+            self._pending.clear()
+        return out
+
+    # ------------------------------------------------------------------------ internal
+
+    def _hold(self, now: float, event: str, reason: str) -> None:
+        self.holds += 1
+        self._hold_since = now
+        self._to(HOLD, event, reason, now)
+
+    def _to(self, mode: str, event: str, reason: str, now: float) -> None:
+        previous, self.mode = self.mode, mode
+        self._pending.append(Transition(event, reason, mode, previous, now))
+
+    def _event(self, event: str, reason: str, now: float) -> None:
+        self._pending.append(Transition(event, reason, self.mode, self.mode, now))

@@ -1,0 +1,387 @@
+"""The brain against a fake body made with :class:`~robot_runtime.transport.link.Link`
+directly: malformed STATEs are counted and dropped, never used; the truth block and the round
+trip come through; a body that holds, refuses, hangs or goes away is reported and no longer
+commanded; a wrong prefix or an unreachable endpoint is a clear error within seconds.
+
+Each test starts its fake body on its own free loopback port and closes it in a finally.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from robot_runtime.control.paper import PaperController
+from robot_runtime.control.params import ControllerParams, load_params
+from robot_runtime.control.whole_body import initial_pose
+from robot_runtime.description import RobotDescription, load_description
+from robot_runtime.errors import LinkError, MessageError
+from robot_runtime.model.sagittal import SagittalModel
+from robot_runtime.remote.brain_cli import free_port
+from robot_runtime.remote.brain_node import BrainResult, BrainSettings, run_brain
+from robot_runtime.transport import messages as msg
+from robot_runtime.transport.keys import SERVICES, Keys
+from robot_runtime.transport.link import REALTIME, Link, LinkSettings, Mailbox, ServiceQueue
+
+DT = 0.005
+FloatArray = NDArray[np.float64]
+
+
+@pytest.fixture(scope="module")
+def small14() -> RobotDescription:
+    return load_description("small14")
+
+
+@pytest.fixture(scope="module")
+def params() -> ControllerParams:
+    return load_params("small14")
+
+
+@pytest.fixture(scope="module")
+def q0(small14: RobotDescription, params: ControllerParams) -> FloatArray:
+    ctrl = PaperController(SagittalModel.from_description(small14), params)
+    return initial_pose(small14, ctrl)[1]
+
+
+def garbage(n: int, q: FloatArray, seq: int) -> list[bytes]:
+    """Payloads a brain must drop: each would move the measured joints by 0.3 rad if used."""
+    bad = msg.State.empty(n)
+    bad.position_rad[:] = q + 0.3
+    bad.mode = "active"
+    good = msg.encode_state(bad, seq, time.monotonic())
+    version = bytearray(good)
+    version[3] = 2
+    magic = bytearray(good)
+    magic[0:2] = b"XX"
+    flags = bytearray(good)
+    flags[4] = 0x02
+    mode = bytearray(good)
+    mode[msg.HEADER_SIZE + 8] = 99
+    nan = msg.State.empty(n)
+    nan.mode = "active"
+    return [
+        good[:-1],  # truncated
+        good + b"\0" * 8,  # oversized
+        good + b"\0" * 100_000,  # far oversized
+        bytes(version),  # wrong version
+        bytes(magic),
+        bytes(flags),
+        bytes(mode),
+        good[: msg.HEADER_SIZE],  # header only
+        b"",
+        bytes(np.random.default_rng(seq).integers(0, 256, len(good), dtype=np.uint8)),
+        msg.encode_command(msg.Command(q + 0.3), seq, 0.0),  # wrong schema on the state key
+        msg.encode_state(msg.State.empty(n - 1), seq, 0.0),  # another robot's joint count
+        msg.encode_state(nan, seq, 0.0),  # well formed, positions never read
+    ]
+
+
+@dataclass
+class FakeBody:
+    """A body made of a Link: STATE at 200 Hz at pose ``q``, services, echo of commands.
+
+    ``script`` changes its behaviour: ``refuse`` (enable refused), ``self_enable`` (becomes
+    active after 0.3 s by itself), ``hold_after`` (s after enable), ``hang_after`` (stops
+    publishing, presence stays), ``vanish_after`` (closes its session), ``garbage`` (bad
+    payloads around every third STATE while active).
+    """
+
+    endpoint: str
+    q: FloatArray
+    prefix: str = "robots/small14"
+    script: dict[str, float | str | bool] = field(default_factory=dict)
+    mode: str = "inactive"
+    sent_garbage: int = 0
+    commands: list[tuple[float, int, FloatArray]] = field(default_factory=list)
+    hold_seq: int | None = None
+    stopped_s: float | None = None
+    seq: int = 0
+
+    def __post_init__(self) -> None:
+        keys = Keys(self.prefix)
+        self.link = Link(LinkSettings(listen=(self.endpoint,)), keys, "body")
+        self.link.announce("body")
+        self.calls = ServiceQueue()
+        self.link.serve(SERVICES, self.calls)
+        self.cmd_box = Mailbox()
+        self.link.subscribe(keys.command, self.cmd_box)
+        self.pub = self.link.publisher(keys.state, REALTIME)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _answer(self, enabled_at: list[float]) -> None:
+        for call in self.calls.drain():
+            ok, text = True, ""
+            if call.name == "enable":
+                if self.script.get("refuse"):
+                    ok, text = False, "e-stop is latched: clear it before enabling"
+                else:
+                    self.mode = "active"
+                    enabled_at.append(time.monotonic())
+            elif call.name in ("disable", "estop"):
+                self.mode = "inactive" if call.name == "disable" else "estop"
+            elif call.name == "status":
+                text = json.dumps(
+                    {
+                        "mode": self.mode,
+                        "events": [
+                            {
+                                "event": "hold",
+                                "mode": "hold",
+                                "reason": "fake watchdog: no command",
+                            },
+                            {"event": "other", "mode": "active", "reason": "not this one"},
+                        ],
+                    }
+                )
+            self.link.answer(call, msg.encode_ack(ok, text))
+
+    def _run(self) -> None:
+        n = len(self.q)
+        state = msg.State.empty(n, truth=True)
+        state.position_rad[:] = self.q
+        state.velocity_radps[:] = 0.0
+        for a in (state.force_n, state.torque_nm, state.raw_force_n, state.raw_torque_nm):
+            a[:] = 0.0
+        assert state.truth is not None
+        state.truth.tip_x, state.truth.tip_z, state.truth.support = 0.123, 0.2, 3
+        state.lifecycle = "inactive"
+        t = 0.0
+        enabled_at: list[float] = []
+        start = next_s = time.monotonic()
+        k = 0
+        while not self.stop.is_set():
+            self._answer(enabled_at)
+            got = self.cmd_box.take()
+            if got is not None:
+                h, cmd = msg.decode_command(got[0], n)
+                self.commands.append((got[1], cmd.state_seq, cmd.goal_rad))
+                state.cmd_seq, state.cmd_stamp = h.seq, h.stamp
+            now = time.monotonic()
+            if self.script.get("self_enable") and self.mode == "inactive" and now - start > 0.3:
+                self.mode = "active"
+                enabled_at.append(now)
+            since = now - enabled_at[0] if enabled_at else -1.0
+            hold = self.script.get("hold_after")
+            if isinstance(hold, float) and since > hold and self.mode == "active":
+                self.mode = "hold"
+                self.hold_seq = self.seq + 1
+            for what in ("hang_after", "vanish_after"):
+                after = self.script.get(what)
+                if isinstance(after, float) and since > after:
+                    self.stopped_s = time.monotonic()
+                    if what == "vanish_after":
+                        self.link.close()
+                    self.stop.wait()
+                    return
+            state.t = t
+            state.wrench_stamp = t
+            state.mode = self.mode
+            self.seq += 1
+            bad = self.script.get("garbage") and self.mode == "active" and k % 3 == 0
+            if bad:
+                junk = garbage(n, self.q, self.seq)
+                for payload in junk[:6]:
+                    self.pub.put(payload)
+            self.pub.put(msg.encode_state(state, self.seq, time.monotonic()))
+            if bad:
+                for payload in junk[6:]:
+                    self.pub.put(payload)
+                self.sent_garbage += len(junk)
+            k += 1
+            t += DT
+            next_s += DT
+            time.sleep(max(0.0, next_s - time.monotonic()))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5.0)
+        self.link.close()
+
+
+def _brain(
+    small14: RobotDescription,
+    params: ControllerParams,
+    endpoint: str,
+    duration_s: float = 1.0,
+    prefix: str | None = None,
+    enable: bool = True,
+    reports: list[tuple[float, str]] | None = None,
+) -> BrainResult:
+    def report(line: str) -> None:
+        if reports is not None:
+            reports.append((time.monotonic(), line))
+
+    return run_brain(
+        small14,
+        params,
+        LinkSettings(connect=(endpoint,)),
+        Keys.for_robot("small14", prefix),
+        duration_s,
+        DT,
+        enable=enable,
+        settings=BrainSettings(),
+        on_report=report,
+    )
+
+
+def _fake(q0: FloatArray, **script: float | str | bool) -> FakeBody:
+    return FakeBody(f"tcp/127.0.0.1:{free_port()}", q0, script=dict(script))
+
+
+def test_malformed_states_are_counted_and_dropped_never_used(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    fake = _fake(q0, garbage=True)
+    try:
+        out = _brain(small14, params, fake.endpoint)
+        sent = fake.sent_garbage
+    finally:
+        fake.close()
+    r = out.result
+    assert r.fault is None, r.fault
+    assert len(r.trace) == 200
+    # every measured joint came from a valid STATE: the garbage would be 0.3 rad off
+    n_j = len(small14.joints)
+    i = r.columns.index(f"q_meas_{small14.joint_names[0]}")
+    np.testing.assert_array_equal(r.trace[:, i : i + n_j], np.tile(q0, (len(r.trace), 1)))
+    per_cycle = len(garbage(n_j, q0, 1))
+    # counted: all but those sent after the brain's last look (at most two cycles' worth)
+    assert sent >= 60 * per_cycle
+    assert sent - 2 * per_cycle <= out.stats.rx_bad <= sent
+    kinds = set(out.stats.bad_reasons)
+    assert {"state version #; this build reads version #", "bad magic # (expected #)"} <= kinds
+    assert out.stats.rx_ok >= 200
+    # the truth block came through; the round trip was measured on echoes
+    np.testing.assert_array_equal(r.column("tip_true_x"), 0.123)
+    assert np.all(r.column("support") == 3)
+    link = out.link_summary()
+    assert link["rtt_ms"]["samples"] > 150
+    assert 0.0 < link["rtt_ms"]["p50"] < 50.0
+    # each command answers a STATE the fake sent, with finite goals
+    assert fake.commands and all(np.all(np.isfinite(g)) for _, _, g in fake.commands)
+    assert max(s for _, s, _ in fake.commands) <= fake.seq
+
+
+def test_wrong_prefix_names_the_prefixes_seen(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    fake = _fake(q0)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(LinkError) as err:
+            _brain(small14, params, fake.endpoint, prefix="robots/other")
+        took = time.monotonic() - t0
+    finally:
+        fake.close()
+    text = str(err.value)
+    assert "robots/other" in text and "robots/small14" in text, text
+    assert took < 6.0
+    assert not fake.commands
+
+
+def test_unreachable_endpoint_is_a_link_error_within_seconds(
+    small14: RobotDescription, params: ControllerParams
+) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    t0 = time.monotonic()
+    with pytest.raises(LinkError, match="nothing answers"):
+        _brain(small14, params, endpoint)
+    assert time.monotonic() - t0 < 6.0
+
+
+def test_refused_enable_is_a_bring_up_fault_with_the_body_words(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    fake = _fake(q0, refuse=True)
+    try:
+        out = _brain(small14, params, fake.endpoint)
+    finally:
+        fake.close()
+    assert out.result.fault is not None
+    assert "refused to enable: e-stop is latched" in out.result.fault
+    assert not fake.commands
+
+
+def test_a_body_that_holds_is_reported_and_no_longer_commanded(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    fake = _fake(q0, hold_after=0.4)
+    try:
+        out = _brain(small14, params, fake.endpoint, duration_s=3.0)
+    finally:
+        fake.close()
+    fault = out.result.fault
+    assert fault is not None and "mode hold" in fault and "fake watchdog" in fault, fault
+    assert fake.hold_seq is not None
+    # no command answered a STATE that said hold
+    assert max(s for _, s, _ in fake.commands) < fake.hold_seq
+    # the body's own safe state is not escalated to an e-stop
+    assert fake.mode == "hold"
+    assert any(e[1] == "estop_not_sent" for e in out.result.events)
+
+
+def test_a_hung_body_is_reported_after_the_state_timeout(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    fake = _fake(q0, hang_after=0.4)
+    reports: list[tuple[float, str]] = []
+    try:
+        out = _brain(small14, params, fake.endpoint, duration_s=3.0, reports=reports)
+        last_cmd = fake.commands[-1][0]
+    finally:
+        fake.close()
+    assert out.result.fault is not None and "no valid STATE for" in out.result.fault
+    assert fake.stopped_s is not None and reports
+    assert "no valid STATE" in reports[0][1]
+    latency = reports[0][0] - fake.stopped_s
+    assert 0.1 < latency < 0.4, latency  # the 0.15 s state timeout, plus a loaded machine
+    assert last_cmd <= fake.stopped_s + 0.02
+
+
+def test_a_vanished_body_is_reported_at_once(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    fake = _fake(q0, vanish_after=0.4)
+    reports: list[tuple[float, str]] = []
+    try:
+        out = _brain(small14, params, fake.endpoint, duration_s=3.0, reports=reports)
+    finally:
+        fake.close()
+    assert out.result.fault is not None
+    assert fake.stopped_s is not None and reports
+    assert out.stats.body_lost_s is not None and out.stats.last_command_s is not None
+    assert out.stats.last_command_s < out.stats.body_lost_s
+    latency = reports[0][0] - fake.stopped_s
+    assert latency < 0.2, (latency, reports)
+    assert any(e[1] == "estop_not_delivered" for e in out.result.events)
+
+
+def test_without_enable_the_brain_waits_for_someone_else(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    fake = _fake(q0, self_enable=True)
+    try:
+        out = _brain(small14, params, fake.endpoint, duration_s=0.5, enable=False)
+    finally:
+        fake.close()
+    assert out.result.fault is None, out.result.fault
+    assert len(out.result.trace) == 100
+    assert [e[1] for e in out.result.events][:3] == ["configured", "waiting", "enabled"]
+
+
+def test_messages_reject_what_the_fuzz_sends() -> None:
+    """The fuzz payloads are bad for the decoder itself (so the brain test means something)."""
+    q = np.zeros(14)
+    for payload in garbage(14, q, 7)[:-1]:
+        with pytest.raises(MessageError):
+            msg.decode_state(payload, 14)
+    assert math.isnan(msg.decode_state(garbage(14, q, 7)[-1], 14)[1].position_rad[0])

@@ -1,0 +1,217 @@
+"""The body's watchdog as pure logic: time is an argument, no clock, no devices."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robot_runtime.remote.watchdog import Transition, Watchdog, WatchdogConfig
+
+TIMEOUT_S = 0.1
+RELAX_S = 1.0
+RAMP_S = 0.5
+
+
+def _wd(**kw: object) -> Watchdog:
+    cfg = dict(cmd_timeout_ms=100.0, relax_after_ms=1000.0, rearm_ramp_s=RAMP_S)
+    cfg.update(kw)  # type: ignore[arg-type]
+    return Watchdog(WatchdogConfig(**cfg))  # type: ignore[arg-type]
+
+
+def _events(trs: list[Transition]) -> list[str]:
+    return [tr.event for tr in trs]
+
+
+def _active(wd: Watchdog, t0: float = 0.0) -> float:
+    """Enable at ``t0``, stream commands every 5 ms until active; returns the time."""
+    assert wd.enable(t0)[0]
+    assert _events(wd.step(t0)) == ["enabled"]
+    t = t0
+    while wd.mode != "active":
+        assert wd.command(t)
+        wd.step(t)
+        t += 0.005
+        assert t < t0 + RAMP_S + 0.1
+    return t
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("cmd_timeout_ms", 0.0),
+        ("cmd_timeout_ms", -1.0),
+        ("cmd_timeout_ms", math.nan),
+        ("relax_after_ms", -5.0),
+        ("relax_after_ms", math.inf),
+        ("rearm_ramp_s", 0.0),
+        ("relax_action", "sleep"),
+        ("cmd_timeout_ms", "100"),
+    ],
+)
+def test_config_names_the_bad_field(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        WatchdogConfig(**{field: value})  # type: ignore[arg-type]
+
+
+def test_not_enabled_ignores_and_counts_commands() -> None:
+    wd = _wd()
+    for k in range(10):
+        assert not wd.command(k * 0.005)
+        assert wd.step(k * 0.005) == []
+    assert wd.mode == "inactive"
+    assert wd.ignored == 10
+
+
+def test_enable_ramps_from_hold_with_no_jump() -> None:
+    wd = _wd()
+    hold = np.array([0.1, -0.2, 0.3])
+    cmd = np.array([0.5, 0.4, -0.3])
+    assert wd.enable(1.0)[0]
+    assert wd.mode == "rearm"
+    assert wd.ramp(1.0) == 0.0  # no command yet: hold
+    t = 1.02
+    prev = hold.copy()
+    fractions = []
+    while True:
+        assert wd.command(t)
+        trs = wd.step(t)
+        a = wd.ramp(t)
+        fractions.append(a)
+        goal = hold + a * (cmd - hold)
+        # never a jump: the goal moves at most |cmd - hold| * dt / ramp per cycle
+        assert np.all(np.abs(goal - prev) <= np.abs(cmd - hold) * 0.005 / RAMP_S + 1e-12)
+        prev = goal
+        if "rearmed" in _events(trs):
+            break
+        t += 0.005
+        assert t < 1.02 + RAMP_S + 0.05
+    assert fractions[0] == 0.0  # the ramp starts at the first command, from the hold pose
+    assert np.all(np.diff(fractions) >= 0.0)
+    assert wd.mode == "active" and wd.ramp(t) == 1.0
+    assert t - 1.02 == pytest.approx(RAMP_S, abs=0.006)
+
+
+def test_hold_exactly_after_cmd_timeout() -> None:
+    wd = _wd()
+    t = _active(wd)
+    wd.command(t)
+    assert wd.step(t + TIMEOUT_S - 1e-6) == []
+    assert wd.mode == "active"
+    trs = wd.step(t + TIMEOUT_S + 1e-6)
+    assert _events(trs) == ["watchdog_hold"]
+    assert wd.mode == "hold"
+    assert "100 ms" in trs[0].reason and "timeout" in trs[0].reason
+    assert wd.holds == 1
+
+
+def test_rearm_without_commands_holds_after_timeout() -> None:
+    wd = _wd()
+    wd.enable(0.0)
+    wd.step(0.0)
+    assert wd.step(TIMEOUT_S - 1e-6) == [] and wd.mode == "rearm"
+    assert _events(wd.step(TIMEOUT_S + 1e-6)) == ["watchdog_hold"]
+
+
+@pytest.mark.parametrize("action", ["torque_off", "relax"])
+def test_relax_after_relax_after_ms(action: str) -> None:
+    wd = _wd(relax_action=action)
+    t = _active(wd)
+    wd.command(t)
+    t_hold = t + TIMEOUT_S + 0.001
+    assert _events(wd.step(t_hold)) == ["watchdog_hold"]
+    assert wd.step(t_hold + RELAX_S - 1e-6) == []
+    trs = wd.step(t_hold + RELAX_S + 1e-6)
+    assert _events(trs) == ["relaxed"] and wd.mode == "relaxed"
+    assert action in trs[0].reason
+    assert wd.relaxes == 1
+
+
+def test_hold_never_resumes_by_itself() -> None:
+    wd = _wd()
+    t = _active(wd)
+    t += TIMEOUT_S + 0.01
+    wd.step(t)
+    assert wd.mode == "hold"
+    for k in range(400):  # commands come back, through the relax and beyond
+        now = t + k * 0.005
+        assert not wd.command(now)
+        wd.step(now)
+        assert wd.mode in ("hold", "relaxed")
+    assert wd.mode == "relaxed"
+    assert wd.ignored == 400
+    # only an explicit enable re-arms, from a ramp that starts at 0
+    assert wd.enable(t + 3.0)[0]
+    assert wd.mode == "rearm" and wd.ramp(t + 3.0) == 0.0
+    assert wd.command(t + 3.01)
+    assert wd.ramp(t + 3.01) == 0.0
+
+
+def test_brain_lost_holds_at_once() -> None:
+    wd = _wd()
+    wd.brain(True, 0.0)
+    assert _events(wd.step(0.0)) == ["brain_present"]
+    t = _active(wd, 0.1)
+    wd.command(t)
+    wd.brain(False, t + 0.001)
+    assert wd.mode == "hold"  # at once, before any timeout
+    trs = wd.step(t + 0.001)
+    assert _events(trs) == ["brain_lost"] and trs[0].changed
+    wd.brain(True, t + 0.5)
+    assert _events(wd.step(t + 0.5)) == ["brain_present"]
+    assert wd.mode == "hold"  # its return re-arms nothing
+
+
+def test_estop_latches_until_cleared() -> None:
+    wd = _wd()
+    t = _active(wd)
+    ok, _ = wd.estop(t, "operator")
+    assert ok and wd.mode == "estop"
+    assert _events(wd.step(t)) == ["estop"]
+    ok, why = wd.enable(t + 0.1)
+    assert not ok and "e-stop" in why and "clear_estop" in why
+    assert wd.disable(t + 0.2)[0] and wd.mode == "estop"
+    assert not wd.command(t + 0.3)
+    wd.fault(t + 0.35, "bus gone")
+    assert wd.mode == "estop"  # the e-stop stays the stronger state
+    ok, _ = wd.clear_estop(t + 0.4)
+    assert ok and wd.mode == "inactive"
+    assert _events(wd.step(t + 0.4)) == ["fault", "estop_cleared"]
+    assert wd.enable(t + 0.5)[0] and wd.mode == "rearm"
+
+
+def test_fault_needs_an_enable() -> None:
+    wd = _wd()
+    t = _active(wd)
+    wd.fault(t, "servo bus: timeout")
+    assert wd.mode == "fault"
+    wd.fault(t + 0.01, "servo bus: again")  # one event per fault
+    assert _events(wd.step(t + 0.01)) == ["fault"]
+    for k in range(100):
+        assert not wd.command(t + 0.02 + k * 0.005)
+        wd.step(t + 0.02 + k * 0.005)
+    assert wd.mode == "fault"
+    assert wd.disable(t + 1.0)[0] and wd.mode == "inactive"
+    wd.fault(t + 1.1, "again")
+    assert wd.enable(t + 1.2)[0] and wd.mode == "rearm"
+    assert wd.fault_reason is None
+
+
+def test_sensor_fault_holds_a_driven_body() -> None:
+    wd = _wd()
+    t = _active(wd)
+    wd.sensor_fault(t, "F/T sensor: no sample")
+    assert wd.mode == "hold"
+    assert _events(wd.step(t)) == ["sensor_fault"]
+    wd2 = _wd()
+    wd2.sensor_fault(0.0, "x")
+    assert wd2.mode == "inactive" and _events(wd2.step(0.0)) == ["sensor_fault"]
+
+
+def test_disable_from_every_driven_mode() -> None:
+    wd = _wd()
+    _active(wd)
+    assert wd.disable(2.0)[0] and wd.mode == "inactive"
+    assert _events(wd.step(2.0)) == ["disabled"]
+    assert wd.disable(2.1) == (True, "already disabled")
