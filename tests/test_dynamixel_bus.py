@@ -355,7 +355,10 @@ def test_crc_errors_at_one_percent_are_retried(description: RobotDescription) ->
             bus.write(goal)
         assert state(bus) is Lifecycle.ACTIVE
         assert emu.stats.corrupted_replies > 10
-        assert bus.stats.crc_errors == emu.stats.corrupted_replies
+        # Every CRC error counted was a corrupted reply; a corrupted reply that came after its
+        # transaction timed out (a stalled machine) is flushed with the stale input instead.
+        assert 0.8 * emu.stats.corrupted_replies <= bus.stats.crc_errors
+        assert bus.stats.crc_errors <= emu.stats.corrupted_replies
         assert bus.stats.retries >= 10
     finally:
         bus.close()

@@ -463,6 +463,63 @@ def test_split_statuses_agrees_with_the_stream_parser(
         assert any(codec.STUFF_PATTERN in bytes((0,)) + b for b in blocks)
 
 
+@given(
+    st.lists(ids, min_size=1, max_size=14, unique=True),
+    st.sampled_from(["hii", "B", "HB", "i", "hhh"]),
+    st.data(),
+)
+def test_sync_reply_layout_agrees_with_the_stream_parser(
+    id_list: list[int], fields: str, data: st.DataObject
+) -> None:
+    layout = codec.SyncReplyLayout(id_list, fields)
+    size = struct.calcsize("<" + fields)
+    blocks = [data.draw(st.binary(min_size=size, max_size=size)) for _ in id_list]
+    raw = b"".join(codec.status(i, 0, b) for i, b in zip(id_list, blocks, strict=True))
+    values = layout.unpack(raw)
+    split = codec.split_statuses(raw, id_list, size)
+    if values is None:  # only a stuffing pattern somewhere sends it to the slower paths
+        assert raw.count(codec.STUFF_PATTERN) > len(id_list)
+        return
+    assert split is not None
+    unpacked = [struct.unpack("<" + fields, s.data) for s in split]
+    assert values == [tuple(col) for col in zip(*unpacked, strict=True)]
+    assert layout.size == len(raw)
+
+
+@given(
+    st.lists(ids, min_size=1, max_size=14, unique=True),
+    st.data(),
+)
+def test_sync_reply_layout_rejects_any_changed_byte_or_error(
+    id_list: list[int], data: st.DataObject
+) -> None:
+    layout = codec.SyncReplyLayout(id_list, "hii")
+    blocks = [struct.pack("<hii", k, -k, 2048 + k) for k in range(len(id_list))]
+    raw = bytearray(b"".join(codec.status(i, 0, b) for i, b in zip(id_list, blocks, strict=True)))
+    assert layout.unpack(raw) is not None
+    at = data.draw(st.integers(0, len(raw) - 1))
+    bad = bytearray(raw)
+    bad[at] ^= data.draw(st.integers(1, 255))
+    assert layout.unpack(bad) is None
+    assert layout.unpack(raw[:-1]) is None
+    assert layout.unpack(raw + b"\x00") is None
+    k = data.draw(st.integers(0, len(id_list) - 1))
+    alert = b"".join(
+        codec.status(i, 0x80 if j == k else 0, b)
+        for j, (i, b) in enumerate(zip(id_list, blocks, strict=True))
+    )
+    assert layout.unpack(alert) is None  # the Alert bit goes the general way
+
+
+def test_sync_reply_layout_refuses_bad_ids() -> None:
+    with pytest.raises(ValueError):
+        codec.SyncReplyLayout([], "hii")
+    with pytest.raises(ValueError):
+        codec.SyncReplyLayout([1, 1], "hii")
+    with pytest.raises(ValueError):
+        codec.SyncReplyLayout([253], "hii")
+
+
 noise = st.binary(max_size=8).map(lambda b: b.replace(b"\xff", b"\x7f"))
 
 

@@ -22,13 +22,20 @@ CommunicationError`.  A latched hardware error raises
 :meth:`recover`.  Messages name the port, the servo id and the joint.
 
 Real-time: :meth:`read` and :meth:`write` allocate only small per-cycle objects (the packets
-and the status list); they block for the wire time plus at most ``(retries + 1) * timeout``.
+and the values of the reply); they block for the wire time plus at most
+``(retries + 1) * timeout``.  The cycle's own packets and reply layout are built once; a clean
+reply is checked and unpacked whole (:class:`~drivers.dynamixel.codec.SyncReplyLayout`) and
+converted for all joints at once with numpy; on a plain POSIX port the cycle's writes and
+reads go straight to the descriptor (pyserial's ``write`` waits in a ``select`` after every
+write, tens of µs on a pty), falling back to pyserial when a write is only partly taken.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import os
+import select
 import struct
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -107,9 +114,20 @@ try:
 except ImportError:  # not a POSIX system
     pass
 
-_STATE = struct.Struct("<hii")  # present current/load, velocity, position
-_GOAL = struct.Struct("<i")
+_STATE_FIELDS = "hii"  # present current/load, velocity, position
+_STATE = struct.Struct("<" + _STATE_FIELDS)
 _SUPPLY = struct.Struct("<HB")  # input voltage, temperature
+#: One servo's block of the goal Sync Write: its id, then Goal Position (pulses).
+_GOAL_BLOCK = np.dtype([("id", "u1"), ("goal", "<i4")])
+
+
+@dataclass(slots=True)
+class _Whole:
+    """The cycle's Sync Read taken whole: its reply layout, and the values of the latest clean
+    reply (one tuple per field of the layout, one value per servo; ``None``: not clean)."""
+
+    layout: codec.SyncReplyLayout
+    values: list[tuple[int, ...]] | None = None
 
 
 @dataclass(slots=True)
@@ -333,10 +351,32 @@ class DynamixelBus(ServoBus):
             )
         self._lo_list = [0] * n
         self._hi_list = [0] * n
+        # The same figures as arrays, to convert every joint of a cycle at once (the same
+        # arithmetic, in the same order, as servo_to_joint / joint_to_servo per joint).
+        self._direction = np.array([j.cal.direction for j in joints], dtype=float)
+        self._zero_rad = np.array([j.cal.zero_offset_rad for j in joints], dtype=float)
+        self._centre_ticks = np.array([c[2] for c in self._conv], dtype=float)
+        self._rad_per_tick = np.array([c[3] for c in self._conv], dtype=float)
+        self._vel_scale = np.array([c[4] for c in self._conv], dtype=float)  # rad/s per count
+        self._torque_scale = np.array([c[5] for c in self._conv], dtype=float)  # N·m per count
+        self._inv_stall = np.array([c[6] for c in self._conv], dtype=float)  # 1 / N·m
+        self._ticks_buf = np.zeros(n)
+        # The cycle's packets: the state Sync Read never changes, the goal Sync Write only in
+        # its goal fields (written in place through a numpy view of the parameters).
+        self._state_packet = (
+            codec.sync_read(STATE_BLOCK_ADDRESS, STATE_BLOCK_SIZE, self._ids) if n else b""
+        )
+        self._whole = _Whole(codec.SyncReplyLayout(self._ids, _STATE_FIELDS)) if n else None
         self._sync_write_params = bytearray(4 + 5 * n)
         struct.pack_into("<HH", self._sync_write_params, 0, ADDR_GOAL_POSITION, 4)
         for i, sid in enumerate(self._ids):
             self._sync_write_params[4 + 5 * i] = sid
+        self._goal_ticks = np.frombuffer(
+            self._sync_write_params, dtype=_GOAL_BLOCK, count=n, offset=4
+        )["goal"]
+        # The port's descriptor when it is a plain POSIX serial port (see _port_write).
+        self._fd: int | None = None
+        self._read_slice_s = min(timeout_s, READ_SLICE_S)
 
     # ------------------------------------------------------------------ beyond the HAL
 
@@ -447,7 +487,10 @@ class DynamixelBus(ServoBus):
         self._configured = False
         self._close_port()
         # Reads wait in short slices so each transaction's own deadline rules.
-        self._port = _open(self.url, self.baud, min(self.timeout_s, READ_SLICE_S), self.name)
+        self._port = _open(self.url, self.baud, self._read_slice_s, self.name)
+        # pyserial's own class on POSIX: its I/O is plain os.read / os.write on ``fd``.
+        if os.name == "posix" and type(self._port) is serial.Serial:
+            self._fd = self._port.fileno()
         self.stats = BusStats()
         self._alerts.clear()
         self._flags[:] = 0
@@ -504,23 +547,18 @@ class DynamixelBus(ServoBus):
         self._set_torque(0)
 
     def _read(self, out: JointStates) -> None:
-        data = self._read_state()
-        pos: list[float] = []
-        vel: list[float] = []
-        eff: list[float] = []
-        ratio: list[float] = []
-        unpack = _STATE.unpack
-        for sid, cal, centre, rad_per_tick, vel_scale, torque_scale, inv_stall in self._conv:
-            load, velocity, ticks = unpack(data[sid])
-            pos.append(servo_to_joint(cal, (ticks - centre) * rad_per_tick))
-            vel.append(velocity * vel_scale)
-            torque = load * torque_scale  # N·m, joint frame
-            eff.append(torque)
-            ratio.append(abs(torque) * inv_stall)
-        out.position_rad[:] = pos
-        out.velocity_radps[:] = vel
-        out.effort_nm[:] = eff
-        out.load_ratio[:] = ratio
+        load, velocity, ticks = self._read_state()
+        # servo_to_joint((ticks - centre) * rad_per_tick) of every joint (rad)
+        pos = out.position_rad
+        pos[:] = ticks
+        pos -= self._centre_ticks
+        pos *= self._rad_per_tick
+        pos -= self._zero_rad
+        pos *= self._direction
+        np.multiply(velocity, self._vel_scale, out=out.velocity_radps)  # rad/s
+        np.multiply(load, self._torque_scale, out=out.effort_nm)  # N·m, joint frame
+        np.abs(out.effort_nm, out=out.load_ratio)
+        out.load_ratio *= self._inv_stall
         self._cycle += 1
         if self._poll_period and self._cycle % self._poll_period == 0:
             self._poll()
@@ -532,21 +570,29 @@ class DynamixelBus(ServoBus):
             self._report_alerts()
 
     def _write(self, goal_rad: FloatArray) -> FloatArray:
-        params = self._sync_write_params
-        sent: list[float] = []
-        pack = _GOAL.pack_into
-        offset = 5
-        for goal, (_, cal, centre, rad_per_tick, *_), lo, hi in zip(
-            goal_rad.tolist(), self._conv, self._lo_list, self._hi_list, strict=True
-        ):
-            ticks = round(joint_to_servo(cal, goal) / rad_per_tick) + centre
-            ticks = lo if ticks < lo else hi if ticks > hi else ticks
-            pack(params, offset, ticks)
-            offset += 5
-            sent.append(servo_to_joint(cal, (ticks - centre) * rad_per_tick))
-        self._send(codec.encode_packet(codec.BROADCAST_ID, codec.Instruction.SYNC_WRITE, params))
-        self._sent_buf[:] = sent
-        return self._sent_buf
+        # round(joint_to_servo(goal) / rad_per_tick) + centre, within the pulse limits, of
+        # every joint (np.rint rounds half to even, as round() does)
+        ticks = self._ticks_buf
+        np.multiply(self._direction, goal_rad, out=ticks)
+        np.add(self._zero_rad, ticks, out=ticks)
+        ticks /= self._rad_per_tick
+        np.rint(ticks, out=ticks)
+        ticks += self._centre_ticks
+        np.maximum(ticks, self._lo_ticks, out=ticks)
+        np.minimum(ticks, self._hi_ticks, out=ticks)
+        self._goal_ticks[:] = ticks  # into the Sync Write's parameters
+        self._send(
+            codec.encode_packet(
+                codec.BROADCAST_ID, codec.Instruction.SYNC_WRITE, self._sync_write_params
+            )
+        )
+        # what was sent, back in the joint frame (rad)
+        sent = self._sent_buf
+        np.subtract(ticks, self._centre_ticks, out=sent)
+        sent *= self._rad_per_tick
+        sent -= self._zero_rad
+        sent *= self._direction
+        return sent
 
     # ------------------------------------------------------------------ bring-up steps
 
@@ -696,10 +742,37 @@ class DynamixelBus(ServoBus):
 
     # ------------------------------------------------------------------ cycle pieces
 
-    def _read_state(self) -> dict[int, bytes]:
+    def _read_state(self) -> Sequence[Sequence[int]]:
+        """Present Current/Load, Velocity and Position (register units) of every joint, one
+        sequence per item, in joint order.
+
+        A clean reply to the whole Sync Read is unpacked whole; anything else goes the general
+        way (retries included) and is unpacked per servo.
+        """
+        what = "present state"
         if self.fast_read:
-            return self._fast_read_block(STATE_BLOCK_ADDRESS, STATE_BLOCK_SIZE, "present state")
-        return self._read_block(STATE_BLOCK_ADDRESS, STATE_BLOCK_SIZE, self._ids, "present state")
+            data = self._fast_read_block(STATE_BLOCK_ADDRESS, STATE_BLOCK_SIZE, what)
+        elif self._whole is None:  # no joints: nothing to ask
+            return ((), (), ())
+        else:
+            whole = self._whole
+            whole.values = None
+            data = {
+                sid: st.data
+                for sid, st in self._ask(
+                    self._state_request, self._ids, STATE_BLOCK_SIZE, what, whole=whole
+                ).items()
+            }
+            if whole.values is not None:
+                return whole.values
+        unpack = _STATE.unpack
+        return list(zip(*(unpack(data[sid]) for sid in self._ids), strict=True))
+
+    def _state_request(self, todo: list[int]) -> bytes:
+        """The state Sync Read of ``todo`` (a subsequence of the joints' ids)."""
+        if len(todo) == len(self._ids):
+            return self._state_packet
+        return codec.sync_read(STATE_BLOCK_ADDRESS, STATE_BLOCK_SIZE, todo)
 
     def _poll(self) -> None:
         self.stats.polls += 1
@@ -775,6 +848,7 @@ class DynamixelBus(ServoBus):
         return self._port
 
     def _close_port(self) -> None:
+        self._fd = None
         if self._port is not None:
             with contextlib.suppress(*_PORT_ERRORS):
                 self._port.close()
@@ -787,9 +861,57 @@ class DynamixelBus(ServoBus):
     def _send(self, packet: bytes) -> None:
         port = self._ensure_port()
         try:
-            port.write(packet)
+            self._port_write(port, packet)
         except _PORT_ERRORS as exc:
             raise self._port_failed(exc) from exc
+
+    def _port_write(self, port: serial.SerialBase, packet: bytes) -> None:
+        """Write ``packet``: straight to the descriptor when there is one and it takes every
+        byte at once, else (the rest) through pyserial, which waits for room up to the write
+        timeout.  (pyserial's ``write`` waits in a ``select`` for room after every write,
+        even a complete one: tens of µs on a pty, on the cycle's critical path.)
+
+        Raises:
+            serial.SerialException: the descriptor failed, as pyserial words it.
+        """
+        fd = self._fd
+        if fd is not None:
+            try:
+                n = os.write(fd, packet)
+            except BlockingIOError:
+                n = 0
+            except OSError as exc:
+                raise serial.SerialException(f"write failed: {exc}") from exc
+            if n == len(packet):
+                return
+            packet = packet[n:]
+        port.write(packet)
+
+    def _port_read(self, port: serial.SerialBase, size: int) -> bytes:
+        """Up to ``size`` bytes, waiting at most the read slice (s) for the first: what one
+        ``select`` and one ``os.read`` give on the descriptor, else pyserial's ``read``.
+
+        Raises:
+            serial.SerialException: the descriptor failed or hung up, as pyserial words it.
+        """
+        fd = self._fd
+        if fd is None:
+            return bytes(port.read(size))
+        try:
+            ready, _, _ = select.select((fd,), (), (), self._read_slice_s)
+            if not ready:
+                return b""
+            data = os.read(fd, size)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:
+            raise serial.SerialException(f"read failed: {exc}") from exc
+        if not data:
+            raise serial.SerialException(
+                "device reports readiness to read but returned no data "
+                "(device disconnected or multiple access on port?)"
+            )
+        return data
 
     def _sync_write(self, address: int, size: int, blocks: Sequence[bytes]) -> None:
         self._send(codec.sync_write(address, size, zip(self._ids, blocks, strict=True)))
@@ -838,7 +960,7 @@ class DynamixelBus(ServoBus):
         self.stats.transactions += 1
         try:
             port.reset_input_buffer()
-            port.write(packet)
+            self._port_write(port, packet)
             deadline = (
                 time.perf_counter()
                 + _wire_s(len(packet) + expect, self.baud)
@@ -847,7 +969,7 @@ class DynamixelBus(ServoBus):
             )
             received = 0
             while True:
-                chunk = port.read(max(1, expect - received))
+                chunk = self._port_read(port, max(1, expect - received))
                 if chunk:
                     received += len(chunk)
                     stream.feed(chunk)
@@ -879,10 +1001,15 @@ class DynamixelBus(ServoBus):
         what: str,
         *,
         attempts: int | None = None,
+        whole: _Whole | None = None,
     ) -> dict[int, codec.StatusPacket]:
         """Send ``build(todo)`` and collect one status per id of ``todo``, asking again (the
         ids still missing) up to ``retries`` times.  Each accepted status carries exactly
         ``data_len`` bytes and no error number.
+
+        With ``whole`` (the layout of the reply of every id of ``ids``, in order), a clean
+        reply to the first attempt is unpacked whole into ``whole.values``, and the dict
+        returned is then empty.
 
         Raises:
             CommunicationError: some ids never gave a valid status (or the port failed).
@@ -895,7 +1022,11 @@ class DynamixelBus(ServoBus):
             if attempt:
                 self.stats.retries += 1
             now: dict[int, str] = {}
-            ended = self._transaction(build(todo), todo, data_len, got, now)
+            ended = self._transaction(
+                build(todo), todo, data_len, got, now, None if attempt else whole
+            )
+            if whole is not None and whole.values is not None:
+                return got  # every reply was there and clean: nothing refused
             todo = [s for s in todo if s not in got]
             for sid in todo:
                 reasons[sid] = now.get(sid, ended or "no reply (timeout)")
@@ -927,8 +1058,13 @@ class DynamixelBus(ServoBus):
         data_len: int,
         got: dict[int, codec.StatusPacket],
         reasons: dict[int, str],
+        whole: _Whole | None = None,
     ) -> str:
-        """One request and its replies into ``got``; returns why it ended early ('' if not)."""
+        """One request and its replies into ``got``; returns why it ended early ('' if not).
+
+        With ``whole`` (the layout of the replies of ``todo``), a clean reply is unpacked
+        into ``whole.values`` instead (``got`` stays empty).
+        """
         port = self._ensure_port()
         stream = self._stream
         stream.clear()
@@ -944,7 +1080,7 @@ class DynamixelBus(ServoBus):
         self.stats.transactions += 1
         try:
             port.reset_input_buffer()
-            port.write(packet)
+            self._port_write(port, packet)
             deadline = (
                 time.perf_counter()
                 + _wire_s(len(packet) + expect, self.baud)
@@ -954,13 +1090,19 @@ class DynamixelBus(ServoBus):
             raw = bytearray()
             fast = True  # until something unusual arrives: whole replies, split without a copy
             while pending:
-                chunk = port.read(max(1, expect - len(raw)) if fast else max(1, port.in_waiting))
+                chunk = self._port_read(
+                    port, max(1, expect - len(raw)) if fast else max(1, port.in_waiting)
+                )
                 if fast and chunk:
                     raw += chunk
                     if len(raw) < expect:
                         chunk = b""
                     else:
                         fast = False
+                        if whole is not None:
+                            whole.values = whole.layout.unpack(raw)
+                            if whole.values is not None:
+                                return ""
                         split = codec.split_statuses(raw, todo, data_len)
                         if split is not None:
                             for st in split:

@@ -404,6 +404,90 @@ def split_statuses(
     return out
 
 
+class SyncReplyLayout:
+    """Fastest path of one recurring Sync Read reply: ``len(ids)`` status packets from
+    ``ids`` in that order, each carrying the data fields ``fields`` (:mod:`struct` codes,
+    little-endian, e.g. ``"hii"``), all unpacked by one :class:`struct.Struct`.
+
+    Everything that does not change between cycles (the headers, each packet's CRC up to its
+    ERR byte) is computed once, here.  :meth:`unpack` accepts strictly less than
+    :func:`split_statuses` (additionally: every ERR byte 0, no ``FF FF FD`` anywhere but the
+    headers), so whatever it accepts the stream parser reads the same way.
+
+    Raises:
+        ValueError: no ids, an id outside 0..252, or a repeated id.
+    """
+
+    __slots__ = (
+        "_clean",
+        "_crc_heads",
+        "_crc_struct",
+        "_stride",
+        "_struct",
+        "_words",
+        "data_len",
+        "fields",
+        "ids",
+        "size",
+    )
+
+    def __init__(self, ids: Iterable[int], fields: str) -> None:
+        self.ids = tuple(_unique(ids, "sync reply layout"))
+        self.fields = fields
+        self.data_len = struct.calcsize("<" + fields)
+        #: The whole reply's size on the wire (bytes).
+        self.size = len(self.ids) * (STATUS_OVERHEAD + self.data_len)
+        # Per packet: header (as one little-endian word), ID, LEN, INST, ERR, data..., CRC.
+        self._struct = struct.Struct("<" + ("IBHBB" + fields + "H") * len(self.ids))
+        self._stride = 6 + len(fields)
+        n = len(self.ids)
+        length = self.data_len + 4
+        # What each field before the data must be, per packet: header, ID, LEN, INST, ERR 0.
+        self._clean = (
+            (int.from_bytes(HEADER, "little"),) * n,
+            self.ids,
+            (length,) * n,
+            (STATUS,) * n,
+            (0,) * n,
+        )
+        # Each packet's CRC up to its ERR byte (0 in a clean reply) is fixed; it goes on over
+        # the data as big-endian words for the two-byte table, then an odd byte.  The CRC
+        # struct skips the 9 bytes up to the data, and the CRC itself.
+        self._crc_heads = tuple(
+            crc16(HEADER + bytes((i, length & 0xFF, length >> 8, STATUS, 0))) for i in self.ids
+        )
+        self._words, odd = divmod(self.data_len, 2)
+        self._crc_struct = struct.Struct(
+            ">" + (f"9x{self._words}H" + ("B" if odd else "") + "2x") * n
+        )
+
+    def unpack(self, raw: bytes | bytearray) -> list[tuple[int, ...]] | None:
+        """The data fields of a clean reply, one tuple per field (in ``fields`` order) of one
+        value per servo (in ``ids`` order); ``None`` for anything else (then use
+        :func:`split_statuses` or :class:`PacketStream`).  Never raises."""
+        if len(raw) != self.size or raw.count(STUFF_PATTERN) != len(self.ids):
+            return None
+        values = self._struct.unpack(raw)
+        k = self._stride
+        for j, want in enumerate(self._clean):
+            if values[j::k] != want:
+                return None
+        words = self._crc_struct.unpack(raw)
+        w = self._words
+        odd = self.data_len & 1
+        t, t2 = _CRC_TABLE, _CRC_TABLE2
+        o = 0
+        for crc, received in zip(self._crc_heads, values[k - 1 :: k], strict=True):
+            for word in words[o : o + w]:
+                crc = t2[crc ^ word]
+            if odd:
+                crc = ((crc << 8) & 0xFFFF) ^ t[(crc >> 8) ^ words[o + w]]
+            if crc != received:
+                return None
+            o += w + odd
+        return [values[5 + j :: k] for j in range(len(self.fields))]
+
+
 def status(dev_id: int, error: int = 0, data: bytes = b"") -> bytes:
     """A status packet as a device sends it (stuffed), e.g. for tests of a host.
 
