@@ -235,10 +235,13 @@ def trace_columns(joint_names: tuple[str, ...]) -> tuple[str, ...]:
         "ft_fx", "ft_fy", "ft_fz", "ft_tx", "ft_ty", "ft_tz",
         "push_x", "push_y", "push_z", "tip_true_x", "tip_true_z",
         "cop_x", "cop_y", "normal_force_n", "cop_margin", "support", "trunk_tilt_deg",
-        "bar_internal_n", "tick_us", "period_us",
+        "bar_internal_n", "red_x", "red_z", "com_x",
+        "tick_us", "period_us", "overruns", "rtt_ms", "link_drops",
     )  # fmt: skip
     per_joint = tuple(
-        f"{kind}_{name}" for kind in ("q_req", "q_sent", "q_meas", "temp") for name in joint_names
+        f"{kind}_{name}"
+        for kind in ("q_req", "q_sent", "q_meas", "temp", "load", "volt", "err")
+        for name in joint_names
     )
     return base + per_joint
 
@@ -432,14 +435,18 @@ def _loop(
             *obs.wrench.force_n, *obs.wrench.torque_nm,
             *truth.push_n, truth.tip_x, truth.tip_z,
             truth.cop_x, truth.cop_y, truth.normal_force_n, truth.cop_margin_m, truth.support,
-            truth.trunk_tilt_deg, truth.bar_internal_n,
+            truth.trunk_tilt_deg, truth.bar_internal_n, out.red_x, out.red_z, out.com_x,
         )  # fmt: skip
         row[i_tick] = tick_us
-        j0 = i_tick + 2
+        j0 = i_tick + 5
+        joints = obs.joints
         row[j0 : j0 + n_j] = q_req
         row[j0 + n_j : j0 + 2 * n_j] = sent
-        row[j0 + 2 * n_j : j0 + 3 * n_j] = obs.joints.position_rad
-        row[j0 + 3 * n_j : j0 + 4 * n_j] = obs.joints.temperature_c
+        row[j0 + 2 * n_j : j0 + 3 * n_j] = joints.position_rad
+        row[j0 + 3 * n_j : j0 + 4 * n_j] = joints.temperature_c
+        row[j0 + 4 * n_j : j0 + 5 * n_j] = joints.load_ratio
+        row[j0 + 5 * n_j : j0 + 6 * n_j] = joints.voltage_v
+        row[j0 + 6 * n_j : j0 + 7 * n_j] = joints.error_flags
         if truth.fell is not None:
             fell = truth.fell
             fall_t = t
@@ -457,6 +464,7 @@ def _loop(
                 deadline = now
         wall_now = time.perf_counter()
         row[i_tick + 1] = (wall_now - last_wall) * 1e6
+        row[i_tick + 2] = overruns
         last_wall = wall_now
         if on_tick is not None:
             on_tick(row)

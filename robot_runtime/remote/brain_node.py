@@ -695,9 +695,16 @@ class _Telemetry:
         self._last = math.nan
         self._periods = np.full(256, math.nan)
         self._k = 0
+        self._i_rtt = columns.index("rtt_ms")
+        self._i_drops = columns.index("link_drops")
 
     def tick(self, row: FloatArray) -> None:
         now = time.monotonic()
+        s = self.stats
+        # link health into the row (kept in the trace too): the newest round trip, and the
+        # STATEs lost or dropped so far
+        row[self._i_rtt] = s.rtt_ms[(s.n_rtt - 1) % s.capacity] if s.n_rtt else math.nan
+        row[self._i_drops] = s.states_missed + s.rx_bad
         self._seq += 1
         self._tel.put(msg.encode_telemetry(row, self.crc, self._seq, now))
         self.stats.telemetry += 1
