@@ -207,6 +207,13 @@ def _parser() -> argparse.ArgumentParser:
 
     sub.add_parser("configs", help="list the robots, controllers and scenarios found")
     _add_remote_parsers(sub)
+    certs = sub.add_parser(
+        "zenoh-certs",
+        help="write certificates, passwords and zenoh files for a robot on a LAN",
+        description="See `robot-runtime zenoh-certs --help` and docs/deploy.md.",
+        add_help=False,
+    )
+    certs.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     return parser
 
 
@@ -669,6 +676,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    words = list(sys.argv[1:] if argv is None else argv)
+    if words[:1] == ["zenoh-certs"]:
+        # its own parser (robot_runtime.transport.certs), options and all
+        from robot_runtime.transport import certs
+
+        return certs.main(words[1:])
     args = _parser().parse_args(argv)
     try:
         commands = {

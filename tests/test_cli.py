@@ -159,3 +159,14 @@ def test_configs_lists_everything(capsys: pytest.CaptureFixture[str]) -> None:
     assert "paper_table2" in out
     for name in ("paper", "paper_backward", "paper_stand", "paper_pull_forward"):
         assert name in out
+
+
+def test_zenoh_certs_command_writes_a_set_and_refuses_every_interface(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["zenoh-certs", "--out", str(tmp_path / "set"), "--address", "127.0.0.1"]) == 0
+    assert {"ca.pem", "body.json5", "brain.json5", "dashboard.json5"} <= {
+        p.name for p in (tmp_path / "set").iterdir()
+    }
+    assert main(["zenoh-certs", "--out", str(tmp_path / "bad"), "--address", "0.0.0.0"]) == 2
+    assert "0.0.0.0" in capsys.readouterr().err
