@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -18,6 +18,9 @@ from robot_runtime.config import available
 from robot_runtime.errors import ConfigError, RobotRuntimeError
 
 if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import NDArray
+
     from robot_runtime.control.params import ControllerParams
     from robot_runtime.description import RobotDescription
     from robot_runtime.hardware import HardwareConfig
@@ -107,6 +110,18 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="physics sim scenarios: run the body (HAL and physics) as a separate process and "
         "the brain here, over zenoh on a free loopback port, paced in real time",
+    )
+    sim.add_argument(
+        "--dashboard",
+        metavar="web|viewer|FILE.rrd",
+        help="physics sim scenarios: show the run live in rerun (web viewer on loopback, native "
+        "viewer) or record it to an .rrd, from a dashboard process beside the sim",
+    )
+    sim.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE",
+        help="physics sim scenarios: record every message of the run (docs/recording.md)",
     )
     sim.add_argument(
         "--cmd-timeout-ms",
@@ -207,6 +222,33 @@ def _parser() -> argparse.ArgumentParser:
 
     sub.add_parser("configs", help="list the robots, controllers and scenarios found")
     _add_remote_parsers(sub)
+    from robot_runtime.dashboard.cli import add_dashboard_arguments  # imports no rerun/zenoh
+
+    add_dashboard_arguments(
+        sub.add_parser(
+            "dashboard",
+            help="the brain's telemetry live in rerun: web or native viewer, or an .rrd",
+            description="Subscribe to a robot's telemetry and log it to rerun (docs/dashboard.md).",
+        )
+    )
+    from robot_runtime import recording_cli
+
+    recording_cli.add_record_arguments(
+        sub.add_parser(
+            "record",
+            help="record every message of a robot over zenoh (lossless, its own session)",
+            description="Record STATE, COMMAND, TELEMETRY and HEALTH of a robot into FILE "
+            "(docs/recording.md), until --duration or SIGINT/SIGTERM.",
+        )
+    )
+    recording_cli.add_replay_arguments(
+        sub.add_parser(
+            "replay",
+            help="replay a recording through the controller; exit 1 if its commands differ",
+            description="Re-run the controller on the recorded observations and check it "
+            "issues the recorded commands (bit-identical for a lockstep recording).",
+        )
+    )
     certs = sub.add_parser(
         "zenoh-certs",
         help="write certificates, passwords and zenoh files for a robot on a LAN",
@@ -333,17 +375,58 @@ def _run_session(
     def progress(fraction: float) -> None:
         print(f"\r  running {scenario.name}: {fraction:4.0%}", end="", file=sys.stderr, flush=True)
 
-    result = session.run_sim_session(
-        description,
-        params,
-        operator,
-        scenario.duration_s,
-        dt,
-        physics_dt_s=scenario.physics_dt_s,
-        seed=scenario.seed,
-        realtime=args.realtime or scenario.clock == "realtime",
-        progress=progress if show else None,
+    realtime = args.realtime or scenario.clock == "realtime"
+    rec = None
+    if args.record is not None:
+        from robot_runtime.loop import SensorMount
+        from robot_runtime.recording import attach_recording
+
+        rec = attach_recording(
+            args.record,
+            description,
+            params,
+            scenario.name,
+            control_dt_s=dt,
+            duration_s=scenario.duration_s,
+            seed=scenario.seed,
+            clock="realtime" if realtime else "lockstep",
+            mount=SensorMount.for_description(description),
+        )
+    attachment = None
+    if args.dashboard:
+        from robot_runtime.dashboard.attach import attach_dashboard
+
+        try:
+            attachment = attach_dashboard(args.dashboard, description.name, description.joint_names)
+        except ValueError as exc:
+            raise ConfigError("<command line>", "dashboard", args.dashboard, str(exc)) from None
+    on_tick = _fan_out(
+        rec.on_tick if rec is not None else None,
+        attachment.on_tick if attachment is not None else None,
     )
+    try:
+        result = session.run_sim_session(
+            description,
+            params,
+            operator,
+            scenario.duration_s,
+            dt,
+            physics_dt_s=scenario.physics_dt_s,
+            seed=scenario.seed,
+            realtime=realtime,
+            progress=progress if show else None,
+            wrap_body=rec.wrap_body if rec is not None else None,
+            on_tick=on_tick,
+        )
+    except BaseException:
+        if rec is not None:
+            rec.close(None)  # complete up to the failure
+        raise
+    finally:
+        if attachment is not None:
+            attachment.close()
+    if rec is not None:
+        rec.close(result)
     if show:
         print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
     summary = session.summarise_session(result, params, description.name, scenario.name, dt)
@@ -359,6 +442,23 @@ def _run_session(
         print(session.text_summary(summary))
         print(f"  results in {out}/: " + ", ".join(p.name for p in written))
     return EXIT_FAULT if summary["status"] != "ok" else EXIT_OK
+
+
+def _fan_out(
+    *hooks: Callable[[NDArray[np.float64]], None] | None,
+) -> Callable[[NDArray[np.float64]], None] | None:
+    """One per-tick hook calling each of ``hooks`` that is given (``None`` if none is)."""
+    given = [h for h in hooks if h is not None]
+    if not given:
+        return None
+    if len(given) == 1:
+        return given[0]
+
+    def each(row: NDArray[np.float64]) -> None:
+        for hook in given:
+            hook(row)
+
+    return each
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
@@ -651,6 +751,24 @@ def _cmd_brain(args: argparse.Namespace) -> int:
     return cmd_brain(args)
 
 
+def _cmd_dashboard(args: argparse.Namespace) -> int:
+    from robot_runtime.dashboard.cli import run_dashboard
+
+    return run_dashboard(args)
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from robot_runtime.recording_cli import run_record
+
+    return run_record(args)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from robot_runtime.recording_cli import run_replay
+
+    return run_replay(args)
+
+
 def _cmd_service(args: argparse.Namespace) -> int:
     from robot_runtime.remote.brain_cli import cmd_service
 
@@ -693,6 +811,9 @@ def _main(argv: Sequence[str] | None) -> int:
             "configs": _cmd_configs,
             "body": _cmd_body,
             "brain": _cmd_brain,
+            "dashboard": _cmd_dashboard,
+            "record": _cmd_record,
+            "replay": _cmd_replay,
         }
         if args.command in _SERVICE_COMMANDS:
             return _cmd_service(args)

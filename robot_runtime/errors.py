@@ -110,3 +110,19 @@ class LinkError(RobotRuntimeError):
 class MessageError(RobotRuntimeError):
     """A message on the link could not be decoded (size, magic, schema, version, a value out
     of range); it is counted and dropped, never applied."""
+
+
+class RecordingError(RobotRuntimeError):
+    """A recording file (``docs/recording.md``) cannot be read or written: missing, foreign,
+    a truncated or corrupt header, a format version this build does not read, or a header
+    that does not describe a run replay can rebuild.
+
+    Attributes:
+        path: the file concerned.
+        reason: what is wrong, in words.
+    """
+
+    def __init__(self, path: str, reason: str) -> None:
+        self.path = path
+        self.reason = reason
+        super().__init__(f"{path}: {reason}")

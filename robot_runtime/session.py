@@ -232,8 +232,13 @@ def run_sim_session(
     options: object | None = None,
     realtime: bool = False,
     progress: Callable[[float], None] | None = None,
+    wrap_body: Callable[[Any], Any] | None = None,
+    on_tick: Callable[[FloatArray], None] | None = None,
 ) -> LoopResult:
     """Build the robot on a body backend (found by name) and run the closed loop.
+
+    ``wrap_body`` may wrap the backend's body (a recorder that sees every read and write);
+    ``on_tick`` gets each finished trace row (telemetry, recording).
 
     ``operator`` is the backend's operator profile; ``options`` its options object (default:
     built from ``physics_dt_s`` and ``seed``).  The composition used by ``robot-runtime sim``,
@@ -251,10 +256,11 @@ def run_sim_session(
         else body_options(backend)(physics_dt_s=physics_dt_s, seed=seed)
     )
     robot = body_backend(backend)(description, controller, operator, control_dt_s, opts)
+    body = robot.body if wrap_body is None else wrap_body(robot.body)
     return run_closed_loop(
         description,
         params,
-        robot.body,
+        body,
         robot.plant,
         robot.mount,
         duration_s,
@@ -262,6 +268,7 @@ def run_sim_session(
         controller=controller,
         realtime=realtime,
         progress=progress,
+        on_tick=on_tick,
     )
 
 

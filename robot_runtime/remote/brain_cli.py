@@ -414,17 +414,40 @@ def run_split(
             return EXIT_USAGE
         where = str(ready.get("endpoint") or endpoint)
         settings = LinkSettings(connect=(where,))
-        status = _brain(
-            args,
-            description,
-            params,
-            scenario,
-            keys,
-            settings,
-            True,
-            out,
-            {"split": {"endpoint": where, "body_pid": body.proc.pid}},
-        )
+        recorder = None
+        if getattr(args, "record", None) is not None:
+            from robot_runtime.recording import make_header
+            from robot_runtime.remote.recorder import Recorder
+
+            header = make_header(
+                description,
+                prefix=keys.prefix,
+                source="record",
+                params=params,
+                scenario=scenario.name,
+                control_dt_s=scenario.control_dt_s,
+                duration_s=scenario.duration_s,
+                seed=scenario.seed,
+                clock="split",
+            )
+            recorder = Recorder(settings, keys, args.record, header)
+            recorder.start()
+            recorder.wait_first_state(3.0)
+        try:
+            status = _brain(
+                args,
+                description,
+                params,
+                scenario,
+                keys,
+                settings,
+                True,
+                out,
+                {"split": {"endpoint": where, "body_pid": body.proc.pid}},
+            )
+        finally:
+            if recorder is not None:
+                recorder.stop()
         if status == EXIT_USAGE or (status == EXIT_FAULT and body.proc.poll() is not None):
             print(f"robot-runtime: the body's stderr:\n{body.stderr_text()}", file=sys.stderr)
         return status

@@ -38,6 +38,8 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_LEASE_MS = 1000
 #: How long a connecting side tries its endpoints before it reports them unreachable (ms).
 CONNECT_TIMEOUT_MS = 3000
+#: Batches of the transmit queue of each priority we use (zenoh's default is 2, its most 16).
+TX_QUEUE_BATCHES = 16
 #: How long :meth:`Link.close` waits for zenoh to close the session (s).
 CLOSE_TIMEOUT_S = 2.0
 
@@ -148,6 +150,11 @@ def build_config(settings: LinkSettings) -> zenoh.Config:
     _insert(config, "scouting/multicast/enabled", False, source)
     _insert(config, "scouting/gossip/enabled", False, source)
     _insert(config, "transport/link/tx/lease", settings.lease_ms, source)
+    # zenoh keeps 2 batches per priority and drops a DROP message once it has waited 1 ms for
+    # one: a sender descheduled for a millisecond (a loaded host) then loses control traffic.
+    # More batches absorb such stalls without ever blocking the loop longer than before.
+    for priority in ("real_time", "data_high", "data", "data_low"):
+        _insert(config, f"transport/link/tx/queue/size/{priority}", TX_QUEUE_BATCHES, source)
     if settings.listen or settings.config_file is None:
         _insert(config, "listen/endpoints", list(settings.listen), source)
     elif config.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):

@@ -1,0 +1,19 @@
+"""The dashboard: the brain's telemetry into rerun (live native viewer, web viewer or .rrd).
+
+``scene`` is pure geometry, ``logger`` turns trace rows into rerun entities, ``app`` is the
+dashboard process, ``cli`` its command line, ``attach`` the one-command ``sim --dashboard``
+(publishes and spawns only: rerun stays out of the control process).  See
+``docs/dashboard.md``.
+"""
+
+# Defaults shared by the command line and the process; here so that parsing arguments imports
+# neither rerun nor zenoh.
+#: The body's endpoint (``robot_runtime.transport.link.DEFAULT_ENDPOINT``).
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+#: Rate of the 3D and 2D entities (Hz of body time).
+DEFAULT_VISUAL_HZ = 30.0
+#: Memory limit of the served or spawned viewer (rerun's syntax).
+DEFAULT_MEMORY_LIMIT = "25%"
+#: HTTP port of the web viewer and port of the viewer's gRPC server.
+DEFAULT_WEB_PORT = 9090
+DEFAULT_GRPC_PORT = 9876

@@ -1,0 +1,366 @@
+"""The dashboard: scene geometry, the rerun logger (rows counted back through rerun's own
+reader), the dashboard process against a fake publisher, and ``sim --dashboard FILE.rrd``'s
+composition (robot_runtime.dashboard.attach) on a real 30 s sim run."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+rr = pytest.importorskip("rerun")
+from rerun.chunk import RrdReader  # noqa: E402
+
+from robot_runtime.dashboard import scene  # noqa: E402
+from robot_runtime.dashboard.logger import (  # noqa: E402
+    SKELETON,
+    STEP_EVENTS,
+    TelemetryLogger,
+    default_blueprint,
+)
+from robot_runtime.description import load_description  # noqa: E402
+from robot_runtime.loop import trace_columns  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RERUN = ROOT / ".venv" / "bin" / "rerun"
+DESC = load_description("small14")
+COLUMNS = trace_columns(DESC.joint_names)
+SIM_S = 30.0
+
+
+def _rows_by_entity(path: Path) -> tuple[dict[str, int], dict[str, int], dict[str, Any]]:
+    """Rows per entity on the ``tick`` timeline, distinct ticks per entity, and one sample
+    record batch per entity, read back with rerun's own reader."""
+    store = RrdReader(path).stream().collect()
+    rows: dict[str, int] = defaultdict(int)
+    ticks: dict[str, set[int]] = defaultdict(set)
+    sample: dict[str, Any] = {}
+    for ch in store.stream():
+        if ch.is_static or "tick" not in ch.timeline_names:
+            continue
+        rb = ch.to_record_batch()
+        rows[ch.entity_path] += ch.num_rows
+        ticks[ch.entity_path].update(rb.column("tick").to_pylist())
+        sample.setdefault(ch.entity_path, rb)
+    return dict(rows), {k: len(v) for k, v in ticks.items()}, sample
+
+
+def _verify(path: Path) -> None:
+    exe = str(RERUN) if RERUN.exists() else "rerun"
+    done = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def _synthetic_rows(n: int, dt: float) -> np.ndarray:
+    """Rows of a robot standing in its initial pose, the tip moving, a step every second."""
+    from robot_runtime.control.paper import PaperController
+    from robot_runtime.control.params import load_params
+    from robot_runtime.control.whole_body import initial_pose
+    from robot_runtime.model.sagittal import SagittalModel
+
+    ctrl = PaperController(SagittalModel.from_description(DESC), load_params("small14"))
+    (hx, hz), q0 = initial_pose(DESC, ctrl)
+    c = {name: i for i, name in enumerate(COLUMNS)}
+    rows = np.full((n, len(COLUMNS)), math.nan)
+    for k in range(n):
+        t = k * dt
+        r = rows[k]
+        r[c["t"]] = t
+        r[c["step_count"]] = math.floor(t)
+        r[c["support_leg"]] = -1.0
+        r[c["rs_x"]], r[c["rs_z"]] = hx, hz + DESC.shoulder_from_hip_m
+        r[c["re_x"]], r[c["re_z"]] = hx + 0.1 + 0.01 * t, hz + 0.05
+        r[c["red_x"]] = hx + 0.1
+        r[c["zmp_static_x"]] = hx + 0.005
+        r[c["region_lo_x"]], r[c["region_hi_x"]] = hx - 0.05, hx + 0.05
+        r[c["f_x"]], r[c["f_z"]] = 1.0, 0.0
+        r[c["w_norm"]] = 0.8
+        for kind, value in (("temp", 30.0), ("load", 0.1), ("volt", 11.1)):
+            for j in DESC.joint_names:
+                r[c[f"{kind}_{j}"]] = value
+        for i, j in enumerate(DESC.joint_names):
+            r[c[f"q_meas_{j}"]] = q0[i]
+    return rows
+
+
+# ----------------------------------------------------------------------------------- scene
+
+
+def test_skeleton_stands_on_its_soles() -> None:
+    from robot_runtime.control.paper import PaperController
+    from robot_runtime.control.params import load_params
+    from robot_runtime.control.whole_body import initial_pose
+    from robot_runtime.model.sagittal import SagittalModel
+
+    ctrl = PaperController(SagittalModel.from_description(DESC), load_params("small14"))
+    (hx, hz), q0 = initial_pose(DESC, ctrl)
+    geo = scene.SceneGeometry(DESC)
+    sk = geo.skeleton(hx, hz, q0)
+    # ankles at the hips' lateral offsets, at ankle height; soles flat on the ground
+    assert sk.ankles[0, 1] == pytest.approx(DESC.hip_half_width_m, abs=1e-6)
+    assert sk.ankles[1, 1] == pytest.approx(-DESC.hip_half_width_m, abs=1e-6)
+    assert sk.ankles[:, 2] == pytest.approx([DESC.foot.ankle_height_m] * 2, abs=2e-3)
+    for sole in sk.soles:
+        assert np.allclose(sole[:, 2], 0.0, atol=2e-3)
+    # hands at the shoulders' offsets, the bar between them
+    assert len(sk.strips) == len(geo.strip_names)
+    bar = sk.strips[geo.strip_names.index("bar")]
+    assert bar[:, 1] == pytest.approx([DESC.shoulder_half_width_m, -DESC.shoulder_half_width_m])
+    # support polygon of both soles: their hull, closed, the area of the two soles and between
+    # (the same pitch on both legs: soles side by side)
+    q = q0.copy()
+    for il, ir in zip(*geo.leg_index, strict=True):
+        if il >= 0 and ir >= 0:
+            q[ir] = -q[il] if DESC.joints[il].role.endswith("roll") else q[il]
+    q[[i for i in geo.leg_index[0] + geo.leg_index[1] if DESC.joints[i].role.endswith("roll")]] = 0
+    sk = geo.skeleton(hx, hz, q)
+    poly = scene.support_polygon(sk.soles)
+    assert np.allclose(poly[0], poly[-1]) and np.allclose(poly[:, 2], 0.0)
+    x, y = poly[:-1, 0], poly[:-1, 1]
+    area = 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1)))
+    span = 2 * DESC.hip_half_width_m + DESC.foot.width_m
+    assert area == pytest.approx(DESC.foot.length_m * span, rel=0.05)
+    assert scene.contact_soles(2.0, math.nan) == (False, True)
+    assert scene.contact_soles(math.nan, 0.0) == (True, False)
+    assert scene.contact_soles(math.nan, -1.0) == (True, True)
+    assert len(scene.support_polygon(())) == 0
+
+
+# ---------------------------------------------------------------------------------- logger
+
+
+def test_logger_logs_every_row_decimates_visuals_one_entity_per_vector(tmp_path: Path) -> None:
+    n, dt, hz = 600, 0.01, 10.0  # 6 s of body time
+    rows = _synthetic_rows(n, dt)
+    path = tmp_path / "synthetic.rrd"
+    rec = rr.RecordingStream("test_dashboard")
+    rec.set_sinks(rr.FileSink(str(path)), default_blueprint=default_blueprint())
+    logger = TelemetryLogger(COLUMNS, DESC, rec, visual_hz=hz)
+    for a in range(0, n, 37):  # batches of uneven size
+        logger.log_rows(rows[a : a + 37])
+    with pytest.raises(ValueError):
+        logger.log_rows(rows[:2, :5])
+    rec.flush()
+    rec.disconnect()
+    _verify(path)
+    counts, distinct, sample = _rows_by_entity(path)
+    for entity in ("/series/w_norm", "/series/tip_x", "/series/servo/temp", "/series/u_m"):
+        assert counts[entity] == n, entity
+        assert distinct[entity] == n, entity
+    # the 3D skeleton at ~hz of body time (6 s), not every row
+    assert logger.visual_rows == counts["/" + SKELETON]
+    assert abs(counts["/" + SKELETON] - n * dt * hz) <= 2
+    # one entity per vector: 14 temperatures in one row, no per-joint entity
+    temps = sample["/series/servo/temp"].column("Scalars:scalars")[0].as_py()
+    assert len(temps) == len(DESC.joint_names) and temps[0] == pytest.approx(30.0)
+    assert not any(e.startswith("/series/servo/temp/") for e in counts)
+    # a step decision each second: text log rows
+    assert logger.steps == 5 and counts["/" + STEP_EVENTS] == 5
+
+
+# ------------------------------------------------------------- a real sim run, via attach
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """30 s push_forward in lockstep, its rows published to a dashboard child saving a .rrd
+    (the ``sim --dashboard FILE.rrd`` composition)."""
+    from robot_runtime.config import Table
+    from robot_runtime.control.paper import PaperController
+    from robot_runtime.control.params import load_params
+    from robot_runtime.dashboard.attach import attach_dashboard
+    from robot_runtime.loop import run_closed_loop
+    from robot_runtime.model.sagittal import SagittalModel
+    from robot_runtime.registry import body_backend, body_options
+    from robot_runtime.scenario import load_scenario
+    from sim_backend.operator import parse_operator
+
+    out = tmp_path_factory.mktemp("dash")
+    path = out / "sim.rrd"
+    sc = load_scenario("push_forward")
+    params = load_params(sc.controller)
+    operator = parse_operator(
+        sc.operator or Table({}, sc.source, "operator"),
+        seed=sc.seed,
+        envelope_n=params.push_envelope_n,
+    )
+    ctrl = PaperController(SagittalModel.from_description(DESC), params)
+    opts = body_options("sim")(physics_dt_s=sc.physics_dt_s, seed=sc.seed)
+    robot = body_backend("sim")(DESC, ctrl, operator, sc.control_dt_s, opts)
+    log = (out / "dash.out").open("w+")
+    att = attach_dashboard(str(path), DESC.name, DESC.joint_names, stdout=log, stderr=log)
+    try:
+        result = run_closed_loop(
+            DESC, params, robot.body, robot.plant, robot.mount, SIM_S, sc.control_dt_s,
+            controller=ctrl, on_tick=att.on_tick,
+        )  # fmt: skip
+    finally:
+        rc = att.close()
+    log.seek(0)
+    text = log.read()
+    return {"path": path, "result": result, "rc": rc, "att": att, "text": text, "dir": out}
+
+
+def test_sim_dashboard_rrd_has_every_tick(sim_run: dict[str, Any]) -> None:
+    path, result, att = sim_run["path"], sim_run["result"], sim_run["att"]
+    ticks = len(result.trace)
+    assert result.fault is None and ticks == round(SIM_S / 0.005)
+    assert sim_run["rc"] == 0, sim_run["text"]
+    assert att.published == ticks and att.put_errors == 0
+    _verify(path)
+    counts, distinct, _ = _rows_by_entity(path)
+    assert counts["/series/w_norm"] == ticks and distinct["/series/w_norm"] == ticks
+    assert counts["/series/servo/temp"] == ticks
+    assert abs(counts["/" + SKELETON] - SIM_S * 30.0) <= 0.02 * SIM_S * 30.0
+    stopped = [json.loads(x) for x in sim_run["text"].splitlines() if x.startswith("{")][-1]
+    assert stopped["event"] == "stopped" and stopped["rows"] == ticks
+    assert stopped["steps"] >= 1 and counts["/" + STEP_EVENTS] == stopped["steps"]
+
+
+def test_logger_in_process_matches_the_dashboard(sim_run: dict[str, Any]) -> None:
+    """The same trace logged in-process (as a test, never in the control loop) gives the same
+    row counts as the dashboard process did."""
+    result = sim_run["result"]
+    path = sim_run["dir"] / "direct.rrd"
+    rec = rr.RecordingStream("test_dashboard")
+    rec.set_sinks(rr.FileSink(str(path)))
+    logger = TelemetryLogger(result.columns, DESC, rec)
+    logger.log_rows(result.trace)
+    rec.flush()
+    rec.disconnect()
+    counts, _, _ = _rows_by_entity(path)
+    dash, _, _ = _rows_by_entity(sim_run["path"])
+    assert counts["/series/margin"] == dash["/series/margin"] == len(result.trace)
+    assert counts["/" + SKELETON] == dash["/" + SKELETON]
+
+
+# --------------------------------------------------------- the dashboard process, faked brain
+
+
+def _dashboard(args: list[str]) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "robot_runtime.dashboard", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _wait_health(
+    box: Any, proc: subprocess.Popen[str], timeout_s: float = 30.0
+) -> dict[str, float]:
+    from robot_runtime.transport import messages
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for payload, _ in box.drain():
+            _h, role, _m, values = messages.decode_health(payload)
+            if role == "dashboard":
+                return values
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    raise AssertionError("the dashboard never reported")
+
+
+def test_dashboard_process_counts_rows_and_drops_malformed(tmp_path: Path) -> None:
+    from robot_runtime.dashboard.app import free_port
+    from robot_runtime.transport import messages
+    from robot_runtime.transport.keys import Keys
+    from robot_runtime.transport.link import TELEMETRY, FifoBox, Link, LinkSettings
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys.for_robot("small14")
+    path = tmp_path / "fake.rrd"
+    with Link(LinkSettings(listen=(endpoint,)), keys, "body") as link:
+        pub = link.publisher(keys.telemetry, TELEMETRY)
+        health = FifoBox()
+        link.subscribe(keys.health("dashboard"), health)
+        proc = _dashboard(["--connect", endpoint, "--save", str(path), "--exit-after-idle", "3"])
+        _wait_health(health, proc)
+        crc = messages.columns_crc(COLUMNS)
+        rows = _synthetic_rows(400, 0.005)
+        for k, row in enumerate(rows):
+            pub.put(messages.encode_telemetry(row, crc, k + 1, time.monotonic()))
+            if k % 100 == 50:
+                time.sleep(0.01)  # stay well inside the DROP class's buffers
+        pub.put(messages.encode_telemetry(rows[0], crc ^ 1, 999, 0.0))  # another layout
+        pub.put(messages.encode_telemetry(rows[0][:10], crc, 1000, 0.0))  # too few values
+        pub.put(b"RR\x03 garbage")  # truncated
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    stopped = json.loads(out.strip().splitlines()[-1])
+    assert stopped["rows"] == 400 and stopped["malformed"] == 3, err
+    assert "no telemetry for 3 s" in stopped["reason"]
+    _verify(path)
+    counts, _, _ = _rows_by_entity(path)
+    assert counts["/series/tip_x"] == 400
+
+
+def test_dashboard_waits_for_telemetry_and_exits_when_idle(tmp_path: Path) -> None:
+    from robot_runtime.dashboard.app import free_port
+    from robot_runtime.transport.keys import Keys
+    from robot_runtime.transport.link import Link, LinkSettings
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with Link(LinkSettings(listen=(endpoint,)), Keys.for_robot("small14"), "body"):
+        proc = _dashboard(
+            ["--connect", endpoint, "--save", str(tmp_path / "idle.rrd"), "--exit-after-idle", "2"]
+        )
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert f"waiting for telemetry on robots/small14/telemetry at {endpoint}..." in err
+    assert json.loads(out.strip().splitlines()[-1])["rows"] == 0
+    # no body at all: it says so and still ends cleanly
+    proc = _dashboard(
+        ["--connect", f"tcp/127.0.0.1:{free_port()}", "--save", str(tmp_path / "x.rrd"),
+         "--exit-after-idle", "1"]
+    )  # fmt: skip
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "waiting for the body at" in err
+
+
+def test_parsing_and_attach_import_no_rerun() -> None:
+    """``robot-runtime`` builds its parser with the dashboard's options and ``sim`` imports
+    attach: neither may pull rerun into the control process."""
+    code = (
+        "import sys, argparse\n"
+        "from robot_runtime.dashboard.cli import add_dashboard_arguments\n"
+        "import robot_runtime.dashboard.attach\n"
+        "add_dashboard_arguments(argparse.ArgumentParser())\n"
+        "assert 'rerun' not in sys.modules, 'rerun imported'\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    from robot_runtime.dashboard import DEFAULT_CONNECT
+    from robot_runtime.transport.link import DEFAULT_ENDPOINT
+
+    assert DEFAULT_CONNECT == DEFAULT_ENDPOINT
+
+
+def test_bad_input() -> None:
+    from robot_runtime.dashboard.app import DashboardOptions
+    from robot_runtime.dashboard.attach import dashboard_args
+    from robot_runtime.dashboard.cli import main
+    from robot_runtime.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        DashboardOptions(mode="save", save_path=None)
+    with pytest.raises(ConfigError):
+        DashboardOptions(mode="web", visual_hz=-1.0)
+    with pytest.raises(ValueError):
+        dashboard_args("screen")
+    assert dashboard_args("run.rrd")[0] == "save"
+    with pytest.raises(SystemExit) as exc:
+        main(["--web", "--viewer"])
+    assert exc.value.code == 2
+    assert main(["--save", "x.rrd", "--robot", "no_such_robot"]) == 2
