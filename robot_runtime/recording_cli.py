@@ -8,14 +8,15 @@ issues the recorded commands bit for bit (``docs/recording.md``).
 
 Exit status: 0 success (replay: identical); 1 replay found a difference, or the recorder got
 no STATE at all; 2 bad input: a missing, foreign or truncated-header file, an unreachable
-endpoint, a bad zenoh config, a header replay cannot rebuild the run from, an option that is
-not available in this build; one line, no traceback.
+endpoint, a bad zenoh config, a header replay cannot rebuild the run from, a bad
+``--dashboard``/``--export`` target; one line, no traceback.  ``replay --dashboard
+web|viewer|FILE.rrd`` shows the replayed run in a dashboard process; ``--export FILE.rrd``
+writes it as a rerun recording.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import signal
 import sys
 import threading
@@ -170,7 +171,7 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--dashboard",
         metavar="web|viewer|FILE.rrd",
-        help="show the replay on the dashboard (needs robot_runtime.dashboard)",
+        help="show the replay in a dashboard process: web, viewer or FILE.rrd",
     )
     p.add_argument(
         "--export", type=Path, metavar="FILE.rrd", help="write the replay as a rerun file"
@@ -178,27 +179,38 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="print nothing but the verdict")
 
 
-def _dashboard_available() -> str | None:
-    """Why the dashboard cannot be used, or ``None``."""
-    if importlib.util.find_spec("robot_runtime.dashboard") is None:
-        return "the dashboard (robot_runtime.dashboard) is not in this build yet"
-    return "the dashboard is not wired to replay yet"
-
-
 def run_replay(args: argparse.Namespace) -> int:
     """``robot-runtime replay FILE``: 0 identical, 1 a difference, 2 bad input."""
     from robot_runtime.recording import read_recording
     from robot_runtime.replay import replay
 
-    if args.dashboard is not None or args.export is not None:
-        why = _dashboard_available()
-        if why is not None:
-            option = "--dashboard" if args.dashboard is not None else "--export"
-            _error(f"{option} is not available: {why}")
-            return EXIT_USAGE
+    if args.dashboard is not None and args.export is not None:
+        _error("give --dashboard or --export, not both (--dashboard FILE.rrd also exports)")
+        return EXIT_USAGE
+    target = args.dashboard if args.dashboard is not None else args.export
+    if args.export is not None and not str(args.export).endswith(".rrd"):
+        _error(f"--export {args.export}: the file name must end in .rrd")
+        return EXIT_USAGE
+    attachment = None
     try:
         rec = read_recording(args.file)
-        report = replay(rec)
+        if target is not None:
+            from robot_runtime.dashboard.attach import attach_dashboard
+            from robot_runtime.replay import load_description_of
+
+            description = load_description_of(rec, [])
+            try:
+                attachment = attach_dashboard(
+                    str(target), description.name, description.joint_names
+                )
+            except ValueError as exc:
+                _error(f"--dashboard {target}: {exc}")
+                return EXIT_USAGE
+        try:
+            report = replay(rec, attachment.on_tick if attachment is not None else None)
+        finally:
+            if attachment is not None:
+                attachment.close()
     except (RecordingError, ConfigError) as exc:
         _error(str(exc))
         return EXIT_USAGE

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -369,8 +370,11 @@ def _first_difference(
     return int(k), int(j)
 
 
-def replay(rec: Recording) -> ReplayReport:
+def replay(
+    rec: Recording, on_tick: Callable[[NDArray[np.float64]], None] | None = None
+) -> ReplayReport:
     """Re-run the recorded controller on the recorded observations; compare its commands.
+    ``on_tick`` gets each replayed trace row (a dashboard or an .rrd export).
 
     Raises:
         RecordingError: the header lacks what replay needs (parameters, control period,
@@ -404,6 +408,7 @@ def replay(rec: Recording) -> ReplayReport:
         controller=controller,
         tare_samples=inputs.tare_samples,
         ft_timeout_s=float(h.get("ft_timeout_s", 0.2)),
+        on_tick=on_tick,
     )
     wall = time.perf_counter() - wall0
     cols = list(result.columns)

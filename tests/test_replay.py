@@ -130,11 +130,30 @@ def test_a_recording_cut_mid_run_replays_up_to_the_cut(
     assert "cut mid-record" in err
 
 
-def test_dashboard_options_say_they_are_not_available(
+def test_replay_exports_every_tick_to_an_rrd(
+    lockstep: tuple[Path, LoopResult], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import subprocess
+    import sys
+
+    path, result = lockstep
+    rrd = tmp_path / "replay.rrd"
+    assert main(["replay", str(path), "--export", str(rrd)]) == 0
+    assert "bit-identical" in capsys.readouterr().out
+    rerun = Path(sys.executable).with_name("rerun")
+    verify = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True)
+    assert verify.returncode == 0, verify.stderr
+    from tests.test_dashboard import _rows_by_entity
+
+    _counts, distinct, _ = _rows_by_entity(rrd)
+    assert distinct["/series/w_norm"] == len(result.trace)
+
+
+def test_bad_dashboard_targets_are_one_clear_error(
     lockstep: tuple[Path, LoopResult], capsys: pytest.CaptureFixture[str]
 ) -> None:
     path, _ = lockstep
-    assert main(["replay", str(path), "--dashboard", "web"]) == 2
-    assert main(["replay", str(path), "--export", "x.rrd"]) == 2
+    assert main(["replay", str(path), "--export", "x.txt"]) == 2
+    assert main(["replay", str(path), "--dashboard", "web", "--export", "x.rrd"]) == 2
     err = capsys.readouterr().err
-    assert err.count("is not available") == 2 and "Traceback" not in err
+    assert "must end in .rrd" in err and "not both" in err and "Traceback" not in err
