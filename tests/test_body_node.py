@@ -202,6 +202,10 @@ def latest(r: Running) -> m.State:
 
 def enable_active(r: Running, brain: FakeBrain) -> None:
     wait_for(lambda: brain.sent > 5, 5.0, "the brain's commands")
+    # the body must be receiving them (the link's routes are up) before it is enabled, or its
+    # watchdog rightly holds during the re-arm ramp
+    ignored = r.node.wd.ignored
+    wait_for(lambda: r.node.wd.ignored > ignored + 5, 10.0, "the body to receive commands")
     ok, words = r.call("enable")
     assert ok, words
     wait_for(lambda: r.node.wd.mode == "active", 5.0, "active")
