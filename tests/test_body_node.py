@@ -94,7 +94,7 @@ class Running:
 def running(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Running]:
     kw = getattr(request, "param", {})
     wd = WatchdogConfig(
-        cmd_timeout_ms=100.0,
+        cmd_timeout_ms=kw.get("cmd_timeout_ms", 100.0),
         relax_after_ms=kw.get("relax_after_ms", 400.0),
         relax_action=kw.get("relax_action", "torque_off"),
         rearm_ramp_s=0.3,
@@ -341,13 +341,17 @@ def _send_until_counted(
 
 def _assert_targets_never_moved(r: Running, goal: np.ndarray) -> None:
     states = decode_states(r.states)
-    assert len(states) > 50
+    assert len(states) > 10  # the cycles during the fuzz (bad messages are counted at once)
     for _h, st in states:
         assert st.mode == "active"
         # every cycle sent the brain's goal: nothing else moved the joint targets
         np.testing.assert_allclose(st.sent_rad, goal, atol=1e-12)
 
 
+# The fuzz runs in this process beside the node and the fake brain (one interpreter lock):
+# a generous watchdog keeps a stall of the test's own threads from holding the robot, which
+# is not what these tests are about.
+@pytest.mark.parametrize("running", [{"cmd_timeout_ms": 1000.0}], indirect=True)
 def test_fuzz_command_key_counted_dropped_never_applied(running: Running) -> None:
     r = running
     node = r.node
@@ -372,6 +376,10 @@ def test_fuzz_command_key_counted_dropped_never_applied(running: Running) -> Non
         assert status["last_rx_bad"]
 
 
+# The fuzz runs in this process beside the node and the fake brain (one interpreter lock):
+# a generous watchdog keeps a stall of the test's own threads from holding the robot, which
+# is not what these tests are about.
+@pytest.mark.parametrize("running", [{"cmd_timeout_ms": 1000.0}], indirect=True)
 def test_fuzz_service_keys_refused_and_counted(running: Running) -> None:
     r = running
     node = r.node
@@ -418,7 +426,10 @@ def test_services_status_tare_estop(running: Running) -> None:
         assert ok and r.node.wd.mode == "inactive"
         ok, words = r.call("enable")
         assert ok, words
-        wait_for(lambda: r.node.wd.mode == "active", 5.0, "active again")
+        try:
+            wait_for(lambda: r.node.wd.mode == "active", 5.0, "active again")
+        except AssertionError:
+            raise AssertionError(f"not active again: {r.node.events.last(4)}") from None
         names = r.node.events.names()
         for e in ("started", "enabled", "rearmed", "estop", "estop_cleared", "brain_present"):
             assert e in names

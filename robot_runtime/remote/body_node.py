@@ -61,9 +61,9 @@ from robot_runtime.transport.keys import SERVICES, Keys
 from robot_runtime.transport.link import (
     HEALTH,
     REALTIME,
+    FifoBox,
     Link,
     LinkSettings,
-    Mailbox,
     ServiceCall,
     ServiceQueue,
 )
@@ -88,6 +88,8 @@ TARE_SAMPLES = 10
 WINDOW = 1024
 #: A round trip longer than this (s) is not a round trip (another host's clock).
 RTT_MAX_S = 10.0
+#: Commands kept between two cycles (a brain sends one a tick; more is a burst, dropped oldest).
+COMMAND_QUEUE = 256
 
 
 @dataclass(slots=True)
@@ -203,7 +205,9 @@ class BodyNode:
         self._hold = np.zeros(n)  # the positions re-synced at enable or hold (rad)
         self._target = np.zeros(n)  # what goes into the safety stage this cycle (rad)
         self._nan = np.full(n, math.nan)
-        self._mailbox = Mailbox()
+        # every command in order (not latest-wins): a burst of malformed messages must never
+        # hide the good command behind it
+        self._commands = FifoBox(COMMAND_QUEUE)
         self._calls = ServiceQueue()
         self._presence = _Presence()
         self._periods = _Ring()
@@ -239,7 +243,7 @@ class BodyNode:
         try:
             self._state_pub = link.publisher(self.keys.state, REALTIME)
             self._health_pub = link.publisher(self.keys.health("body"), HEALTH)
-            link.subscribe(self.keys.command, self._mailbox)
+            link.subscribe(self.keys.command, self._commands)
             link.serve(SERVICES, self._calls)
             link.announce("body")
             link.watch_presence(self._presence, key=self.keys.presence("brain"))
@@ -403,10 +407,12 @@ class BodyNode:
     # ----------------------------------------------------------------------- commands
 
     def _take_command(self, now: float) -> None:
-        item = self._mailbox.take()
-        if item is None:
-            return
-        payload, arrival = item
+        """Decode every command that came since the last cycle, oldest first; the newest
+        valid one is the goal."""
+        for payload, arrival in self._commands.drain():
+            self._one_command(now, payload, arrival)
+
+    def _one_command(self, now: float, payload: bytes, arrival: float) -> None:
         c = self.counters
         try:
             h, cmd = msg.decode_command(payload, self.n)
@@ -653,7 +659,7 @@ class BodyNode:
                 "rx_bad": c.rx_bad,
                 "rx_stale": c.rx_stale,
                 "command_ignored": self.wd.ignored,
-                "superseded": self._mailbox.superseded,
+                "queue_dropped": self._commands.dropped,
                 "watchdog_holds": self.wd.holds,
                 "relaxes": self.wd.relaxes,
                 "svc_calls": c.svc_calls,
