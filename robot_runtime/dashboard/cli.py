@@ -5,6 +5,7 @@ neither rerun nor zenoh."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -72,6 +73,15 @@ def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--exit-after-idle", type=float, metavar="S", help="stop when no telemetry came for S s"
     )
+    parser.add_argument(
+        "--nice",
+        type=int,
+        default=10,
+        choices=range(20),
+        metavar="N",
+        help="lower this process's CPU priority by N (default 10: the control loop on the same "
+        "machine comes first; 0 keeps it)",
+    )
 
 
 def run_dashboard(args: argparse.Namespace) -> int:
@@ -81,6 +91,13 @@ def run_dashboard(args: argparse.Namespace) -> int:
     from robot_runtime.errors import ConfigError, RobotRuntimeError
 
     mode = "web" if args.web else "viewer" if args.viewer else "save"
+    if args.nice > 0:
+        # An observer yields the CPU to the control processes on the same machine (the viewer
+        # it starts inherits this).
+        try:
+            os.nice(args.nice)
+        except OSError as exc:
+            print(f"robot-runtime dashboard: cannot lower its priority: {exc}", file=sys.stderr)
     try:
         options = DashboardOptions(
             robot=args.robot,
