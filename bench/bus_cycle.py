@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import itertools
 import os
 import statistics
 import sys
@@ -43,6 +42,7 @@ from collections.abc import Iterator
 
 from drivers.dynamixel import DynamixelBus, codec
 from robot_runtime.description import load_description
+from robot_runtime.errors import CommunicationError
 from sim_backend.emulators.dynamixel import DynamixelEmulator
 from sim_backend.mjcf import build_model
 from sim_backend.world import SimWorld
@@ -105,15 +105,25 @@ def dynamixel_cycle(
             bus.read()
             bus.write(goal)
         retries0 = bus.stats.retries
-        stamps = [0.0] * (cycles + 1)
+        durations: list[float] = []
+        faults = 0
         cpu0 = time.thread_time()
-        for k in range(cycles):
-            stamps[k] = time.perf_counter()
-            bus.read()
-            bus.write(goal)
-        stamps[cycles] = time.perf_counter()
+        while len(durations) < cycles:
+            t0 = time.perf_counter()
+            try:
+                bus.read()
+                bus.write(goal)
+            except CommunicationError:
+                # a stall of the machine longer than every retry: counted, the link
+                # recovered, the cycle left out (it measures the host, not the bus)
+                faults += 1
+                if faults > 10:
+                    raise
+                bus.recover()
+                bus.activate()
+                continue
+            durations.append(time.perf_counter() - t0)
         cpu = time.thread_time() - cpu0
-        durations = [b - a for a, b in itertools.pairwise(stamps)]
         limit = bus.cycle_wire_s()
         median = statistics.median(durations)
         return {
@@ -129,6 +139,7 @@ def dynamixel_cycle(
             "ratio": limit / median,
             "cpu_us": cpu / cycles * 1e6,
             "retries": float(bus.stats.retries - retries0),
+            "faults": float(faults),
         }
     finally:
         bus.close()
@@ -149,7 +160,9 @@ def _line(name: str, r: dict[str, float], software: dict[str, float] | None) -> 
         f"({r['limit_hz']:.0f} Hz), cycle {r['cycle_ms']:.3f} ms median (mean "
         f"{r['cycle_mean_ms']:.3f}, p90 {r['cycle_p90_ms']:.3f}) = {r['rate_hz']:.0f} Hz, "
         f"ratio {r['ratio']:.3f} [{verdict}]; driver CPU {r['cpu_us']:.0f} us/cycle; "
-        f"retries {r['retries']:.0f}{sw}"
+        f"retries {r['retries']:.0f}"
+        + (f", {r['faults']:.0f} cycles lost to host stalls" if r.get("faults") else "")
+        + sw
     )
 
 
