@@ -7,13 +7,12 @@ configuration files), reported in one line without a traceback.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from robot_runtime import __version__
+from robot_runtime import __version__, argtypes
 from robot_runtime.config import available
 from robot_runtime.errors import ConfigError, RobotRuntimeError
 
@@ -31,25 +30,8 @@ EXIT_FAULT = 1
 EXIT_USAGE = 2
 
 
-def _duration(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value <= 0.0:
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
-    return value
-
-
-def _positive_ms(text: str) -> float:
-    """A positive, finite number of milliseconds from the command line."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of milliseconds") from None
-    if not (value > 0.0 and value < 1e7):
-        raise argparse.ArgumentTypeError(f"{text!r}: must be > 0 and finite (ms)")
-    return value
+_duration = argtypes.duration
+_positive_ms = argtypes.positive_ms
 
 
 def _seed(text: str) -> int:

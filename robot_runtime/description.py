@@ -21,6 +21,7 @@ Conventions (see ``docs/robots.md``):
 * Optional tables: ``[bar]`` (the bar held by both hands, with the force/torque sensor at its
   centre) and ``[servo]`` (the servo model of every joint: torque, speed, position-servo
   stiffness, and a thermal model).  Both are data only; ``sim_backend`` turns them into physics.
+  ``[protection]`` overrides the thermal and overload thresholds (``docs/protection.md``).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from robot_runtime.config import Table, load_toml, resolve
+from robot_runtime.protection import ProtectionLimits, parse_protection
 
 #: Roles a joint may play; the sagittal model uses the pitch joints, the lateral ones are held.
 JOINT_ROLES = (
@@ -151,7 +153,8 @@ class RobotDescription:
     """A whole robot as described in its TOML file.
 
     ``height_m`` is ``robot.height_m`` when given (checked against :attr:`kinematic_height_m`),
-    else the kinematic height; ``bar`` and ``servo`` are ``None`` when their tables are absent.
+    else the kinematic height; ``bar``, ``servo`` and ``protection`` are ``None`` when their
+    tables are absent (``robot_runtime.protection`` then uses the servo model's defaults).
     """
 
     name: str
@@ -171,6 +174,7 @@ class RobotDescription:
     height_m: float
     bar: Bar | None = None
     servo: ServoModel | None = None
+    protection: ProtectionLimits | None = None
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -366,6 +370,9 @@ def parse_description(root: Table, path: Path) -> RobotDescription:
                 raise root.error("joints", None, f"no {side} {role} joint is listed")
     bar = _bar(root, shoulder_half_width)
     servo = _servo(root)
+    protection = None
+    if root.has("protection"):
+        protection = parse_protection(root.table("protection"), servo.model if servo else None)
     kinematic_height = _kinematic_height(foot, shank, thigh, trunk)
     if math.isnan(height):
         height = kinematic_height
@@ -395,6 +402,7 @@ def parse_description(root: Table, path: Path) -> RobotDescription:
         height_m=height,
         bar=bar,
         servo=servo,
+        protection=protection,
     )
 
 

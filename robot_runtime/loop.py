@@ -33,6 +33,7 @@ from robot_runtime.control.whole_body import WholeBodyMap
 from robot_runtime.description import RobotDescription
 from robot_runtime.errors import CommunicationError, ControlError, HalError
 from robot_runtime.model.sagittal import SagittalModel
+from robot_runtime.protection import Protection
 from robot_runtime.safety import SafetyStage
 
 FloatArray = NDArray[np.float64]
@@ -260,6 +261,7 @@ def run_closed_loop(
     realtime: bool = False,
     progress: Callable[[float], None] | None = None,
     on_tick: Callable[[FloatArray], None] | None = None,
+    protection: Protection | None = None,
 ) -> LoopResult:
     """Bring the body up (configure, enable holding the present pose, tare the F/T sensor
     unloaded), run the loop for ``duration_s``, end in a safe state (torque off).
@@ -280,6 +282,10 @@ def run_closed_loop(
         progress: called with the fraction done about every 5 %.
         on_tick: called with each tick's finished trace row (columns :func:`trace_columns`;
             the row is reused by the next tick: copy what you keep), e.g. to publish telemetry.
+        protection: thermal and overload protection, evaluated on every read of the loop: its
+            speed factors go to the body's safety stage, its events to the events list; at
+            ``stop`` the robot is held and the run ends (torque off), the fault naming the
+            joint (default: none, the speed limits stay as they are).
     """
     model = SagittalModel.from_description(description)
     ctrl = controller or PaperController(model, params)
@@ -334,6 +340,7 @@ def run_closed_loop(
             realtime,
             progress,
             on_tick,
+            protection,
         )
     except BaseException:
         body.estop(plant.time_s - t0, "the loop stopped on an unexpected error")
@@ -376,6 +383,7 @@ def _loop(
     realtime: bool,
     progress: Callable[[float], None] | None,
     on_tick: Callable[[FloatArray], None] | None = None,
+    protection: Protection | None = None,
 ) -> tuple[int, str | None, str | None, float | None, int, bool]:
     """The ticks of :func:`run_closed_loop`; returns (ticks run, fault, fall, fall time,
     overruns, held)."""
@@ -394,6 +402,19 @@ def _loop(
         tick0 = perf()
         try:
             obs = body.read(t)
+            if protection is not None:
+                ps = protection.update(t, obs.joints)
+                for ev in ps.events:
+                    body.events.append(BodyEvent(t, ev.event, ev.message))
+                body.safety.set_speed_scale(ps.speed_scale)
+                if ps.stop:
+                    fault = f"t = {t:.3f} s: protection: {ps.stop_reason}"
+                    try:
+                        body.hold(t, f"protection stop: {ps.stop_reason}")
+                        held = True
+                    except HalError as exc:
+                        body.estop(t, f"protection stop, and holding failed: {exc}")
+                    break
             stamp = obs.wrench.stamp_s
             if stamp != last_stamp:
                 last_stamp, last_fresh = stamp, t

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from robot_runtime import argtypes
 from robot_runtime.errors import ConfigError, LinkError, RecordingError, RobotRuntimeError
 
 EXIT_OK = 0
@@ -38,10 +39,7 @@ def _error(text: str) -> None:
     print(f"robot-runtime: error: {text}", file=sys.stderr, flush=True)
 
 
-def _duration(text: str) -> float:
-    from robot_runtime.cli import _duration as parse
-
-    return parse(text)
+_duration = argtypes.duration
 
 
 # --------------------------------------------------------------------------------- record

@@ -3,8 +3,9 @@
 Per tick, :meth:`SafetyStage.apply` takes the requested goal positions and returns what may be
 sent: a command with any non-finite value is refused whole (the last sent command is held);
 each goal is clamped to its joint limits, then to a per-tick step of ``max_velocity * dt`` from
-the last sent goal.  The stage counts what it changed (:class:`SafetyCounters`).  Re-arming
-never jumps: :meth:`SafetyStage.resync` restarts from measured positions, so the step limit
+the last sent goal, ``max_velocity`` scaled per joint by :meth:`SafetyStage.set_speed_scale`
+(default 1; thermal and overload protection lowers it).  The stage counts what it changed
+(:class:`SafetyCounters`).  Re-arming never jumps: :meth:`SafetyStage.resync` restarts from measured positions, so the step limit
 ramps toward whatever the controller asks next.
 """
 
@@ -90,8 +91,22 @@ class SafetyStage:
         self._tmp = np.empty(n)
         self._lo = np.empty(n)
         self._hi = np.empty(n)
+        #: per-joint factor in [0, 1] on ``limits.max_velocity_radps`` (1: the full limit)
+        self.speed_scale = np.ones(n)
         self.counters = SafetyCounters()
         self.limited_last_tick = False
+
+    def set_speed_scale(self, scale: FloatArray) -> None:
+        """Scale each joint's speed limit by ``scale`` (clamped to [0, 1]; 1 is the full limit,
+        0 holds the joint); kept until changed.  No allocation.
+
+        Raises:
+            ValueError: not one value per joint, or a NaN (the scale is unchanged).
+        """
+        self._check_shape(scale, "speed scales")
+        if np.isnan(scale).any():
+            raise ValueError("safety stage: a speed scale is NaN")
+        np.clip(scale, 0.0, 1.0, out=self.speed_scale)
 
     def resync(self, measured_rad: FloatArray) -> None:
         """Start again from measured joint positions (after enable, a fault or a reconnect);
@@ -144,6 +159,7 @@ class SafetyStage:
         n_limit = int(np.count_nonzero(sent != self.requested))
         step, lo, hi = self._tmp, self._lo, self._hi
         np.multiply(lim.max_velocity_radps, dt, out=step)
+        step *= self.speed_scale
         np.subtract(last, step, out=lo)
         np.add(last, step, out=hi)
         n_step = int(np.count_nonzero(sent < lo) + np.count_nonzero(sent > hi))

@@ -80,7 +80,7 @@ def _add_link_arguments(p: argparse.ArgumentParser, robot_required: bool) -> Non
 
 def add_brain_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments of ``robot-runtime brain``."""
-    from robot_runtime.cli import _duration
+    from robot_runtime.argtypes import duration as _duration
 
     _add_link_arguments(p, robot_required=True)
     p.add_argument("--controller", help="controller name or TOML path (default: the scenario's)")
