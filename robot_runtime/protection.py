@@ -7,8 +7,8 @@ speed limit, and the events of this update in plain words.  Thresholds and their
 in ``docs/protection.md``.
 
 * Temperature (°C) is used as read; the load ratio (effort / rated stall torque) is low-pass
-  filtered over ``load_filter_s`` (a step's peak is not an overload; the servo's own overload
-  shutdown also needs the load to persist).
+  filtered over ``load_filter_s``, from zero at the first read (a step's peak is not an
+  overload; the servo's own overload shutdown also needs the load to persist).
 * The speed factor is 1 below the derate threshold and falls linearly to 0 at the stop
   threshold; it recovers only once the value is ``hysteresis`` below what set it, and a level
   drops only ``hysteresis`` below its threshold, so a value hovering at a threshold does not
@@ -400,11 +400,13 @@ class Protection:
 
     def _update_load(self, t: float, i: int, load: float, dt: float, lim: ProtectionLimits) -> None:
         prev = float(self._load[i])
-        if math.isnan(prev) or lim.load_filter_s == 0.0 or not dt > 0.0:
-            filtered = load if math.isnan(prev) or lim.load_filter_s == 0.0 else prev
+        if lim.load_filter_s == 0.0:
+            filtered = load
+        elif math.isnan(prev) or not dt > 0.0:
+            # the filter starts from no load at the first read (one spike is no overload)
+            filtered = 0.0 if math.isnan(prev) else prev
         else:
-            alpha = -math.expm1(-dt / lim.load_filter_s)
-            filtered = prev + alpha * (load - prev)
+            filtered = prev + -math.expm1(-dt / lim.load_filter_s) * (load - prev)
         self._load[i] = filtered
         h = lim.load_hysteresis
         old = self._load_level[i]

@@ -5,8 +5,8 @@ sent: a command with any non-finite value is refused whole (the last sent comman
 each goal is clamped to its joint limits, then to a per-tick step of ``max_velocity * dt`` from
 the last sent goal, ``max_velocity`` scaled per joint by :meth:`SafetyStage.set_speed_scale`
 (default 1; thermal and overload protection lowers it).  The stage counts what it changed
-(:class:`SafetyCounters`).  Re-arming never jumps: :meth:`SafetyStage.resync` restarts from measured positions, so the step limit
-ramps toward whatever the controller asks next.
+(:class:`SafetyCounters`).  Re-arming never jumps: :meth:`SafetyStage.resync` restarts from
+measured positions, so the step limit ramps toward whatever the controller asks next.
 """
 
 from __future__ import annotations

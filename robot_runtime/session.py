@@ -22,6 +22,7 @@ from robot_runtime.control.params import ControllerParams
 from robot_runtime.description import RobotDescription
 from robot_runtime.hardware import HardwareConfig
 from robot_runtime.loop import FT_TIMEOUT_S, SUPPORT_CODES, LoopResult, SensorMount
+from robot_runtime.protection import Protection
 
 FloatArray = NDArray[np.float64]
 #: Trace columns that hold wall-clock measurements: left out of ``trace_sha256``.
@@ -269,6 +270,7 @@ def run_sim_session(
         realtime=realtime,
         progress=progress,
         on_tick=on_tick,
+        protection=Protection.from_description(description),
     )
 
 
@@ -329,6 +331,7 @@ def run_emulated_session(
                 realtime=True,
                 progress=progress,
                 ft_timeout_s=FT_TIMEOUT_S if ft_timeout_s is None else ft_timeout_s,
+                protection=Protection.from_description(description),
             )
         finally:
             closing = body.close_quietly()

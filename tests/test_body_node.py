@@ -401,6 +401,9 @@ def test_fuzz_service_keys_refused_and_counted(running: Running) -> None:
         assert node.counters.rx_bad >= len(SERVICES) * len(fuzz)
 
 
+# Not a watchdog test: a generous timeout keeps a stall of this process's threads (node, fake
+# brain and test share one interpreter lock) from holding the robot mid-test.
+@pytest.mark.parametrize("running", [{"cmd_timeout_ms": 1000.0}], indirect=True)
 def test_services_status_tare_estop(running: Running) -> None:
     r = running
     ok, text = r.call("status")
@@ -435,6 +438,9 @@ def test_services_status_tare_estop(running: Running) -> None:
             assert e in names
 
 
+# Not a watchdog test: a generous timeout keeps a stall of this process's threads (node, fake
+# brain and test share one interpreter lock) from holding the robot mid-test.
+@pytest.mark.parametrize("running", [{"cmd_timeout_ms": 1000.0}], indirect=True)
 def test_bus_fault_torque_off_keeps_serving_then_recovers(running: Running) -> None:
     r = running
     bus = r.node.body.bus
