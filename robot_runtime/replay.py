@@ -239,22 +239,7 @@ class ReplayBody:
             raise CommunicationError("replay", "the recording has no more observations")
         st = self.states[self.next]
         self.next += 1
-        obs = self._obs
-        j = obs.joints
-        j.position_rad[:] = st.position_rad
-        j.velocity_radps[:] = st.velocity_radps
-        j.effort_nm[:] = st.effort_nm
-        j.temperature_c[:] = st.temperature_c
-        j.error_flags[:] = st.error_flags
-        j.stamp_s = st.t
-        obs.wrench.force_n[:] = st.force_n
-        obs.wrench.torque_nm[:] = st.torque_nm
-        obs.wrench.stamp_s = st.wrench_stamp
-        obs.wrench_raw.force_n[:] = st.raw_force_n
-        obs.wrench_raw.torque_nm[:] = st.raw_torque_nm
-        obs.wrench_raw.stamp_s = st.wrench_stamp
-        obs.t = t
-        return obs
+        return msg.fill_observation(self._obs, st, t)
 
     def write(self, requested_rad: FloatArray, dt: float) -> FloatArray:
         """Limit the goals (rad) as the run's safety stage did; keep what would be sent."""

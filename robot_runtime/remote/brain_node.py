@@ -528,22 +528,7 @@ class RemoteBody:
                 + (f": {why})" if why else ")")
                 + "; the brain stopped commanding"
             )
-        obs = self._obs
-        j = obs.joints
-        j.position_rad[:] = state.position_rad
-        j.velocity_radps[:] = state.velocity_radps
-        j.effort_nm[:] = state.effort_nm
-        j.temperature_c[:] = state.temperature_c
-        j.error_flags[:] = state.error_flags
-        j.stamp_s = state.t
-        obs.wrench.force_n[:] = state.force_n
-        obs.wrench.torque_nm[:] = state.torque_nm
-        obs.wrench.stamp_s = state.wrench_stamp
-        obs.wrench_raw.force_n[:] = state.raw_force_n
-        obs.wrench_raw.torque_nm[:] = state.raw_torque_nm
-        obs.wrench_raw.stamp_s = state.wrench_stamp
-        obs.t = t
-        return obs
+        return msg.fill_observation(self._obs, state, t)
 
     def _publish(self, goal_rad: FloatArray) -> None:
         h = self.feed.header

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from robot_runtime.body import Observation
 from robot_runtime.errors import MessageError
 
 FloatArray = NDArray[np.float64]
@@ -231,6 +232,25 @@ _STATE_ARRAYS = (
     "sent_rad",
     "error_flags",
 )
+
+
+def fill_observation(obs: Observation, msg: State, t: float) -> Observation:
+    """Copy a STATE's readings into the loop's ``obs`` (no allocation); returns ``obs``."""
+    j = obs.joints
+    j.position_rad[:] = msg.position_rad
+    j.velocity_radps[:] = msg.velocity_radps
+    j.effort_nm[:] = msg.effort_nm
+    j.temperature_c[:] = msg.temperature_c
+    j.error_flags[:] = msg.error_flags
+    j.stamp_s = msg.t
+    obs.wrench.force_n[:] = msg.force_n
+    obs.wrench.torque_nm[:] = msg.torque_nm
+    obs.wrench.stamp_s = msg.wrench_stamp
+    obs.wrench_raw.force_n[:] = msg.raw_force_n
+    obs.wrench_raw.torque_nm[:] = msg.raw_torque_nm
+    obs.wrench_raw.stamp_s = msg.wrench_stamp
+    obs.t = t
+    return obs
 
 
 def state_size(n: int, truth: bool) -> int:
