@@ -69,7 +69,12 @@ def open_ft300_sensor(
     from drivers.ft300.sensor import Ft300Sensor
 
     cal = _ft_calibration(calibration, "ft300")
-    return Ft300Sensor(config.port, baud=config.baud, calibration=cal)
+    return Ft300Sensor(
+        config.port,
+        baud=config.baud,
+        calibration=cal,
+        stale_timeout_s=config.stale_timeout_ms * 1e-3,
+    )
 
 
 def open_dynpick_sensor(
@@ -79,4 +84,9 @@ def open_dynpick_sensor(
     from drivers.dynpick.sensor import DynPickSensor
 
     cal = _ft_calibration(calibration, "dynpick")
-    return DynPickSensor(config.port, baud=config.baud, calibration=cal)
+    return DynPickSensor(
+        config.port,
+        baud=config.baud,
+        calibration=cal,
+        stale_timeout_s=config.stale_timeout_ms * 1e-3,
+    )

@@ -17,6 +17,7 @@
     kind = "ft300"                  # or "dynpick"
     port = "/dev/ttyUSB1"
     baud = 19200
+    stale_timeout_ms = 200          # a silent stream fails the read after this long
 
 Joints map to servo ids through the robot description (``servo_id``) and the calibration file.
 """
@@ -50,11 +51,13 @@ class ServoBusConfig:
 
 @dataclass(frozen=True, slots=True)
 class FtSensorConfig:
-    """The bar's F/T sensor: ``kind``, serial ``port`` (URL) and ``baud``."""
+    """The bar's F/T sensor: ``kind``, serial ``port`` (URL), ``baud``, and how long its
+    stream may stay silent before a read fails (``stale_timeout_ms``, ms)."""
 
     kind: str
     port: str
     baud: int
+    stale_timeout_ms: float = 200.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,11 +118,12 @@ def parse_hardware(root: Table, source: str) -> HardwareConfig:
     ft_kind = ft.text("kind", choices=FT_KINDS)
     ft_port = ft.text("port")
     ft_baud = ft.integer("baud", 19200 if ft_kind == "ft300" else 921600, lo=9600)
+    ft_stale = ft.number("stale_timeout_ms", 200.0, positive=True, hi=10_000.0)
     root.finish()
     name = source.rsplit("/", 1)[-1].removesuffix(".toml")
     return HardwareConfig(
         name=name,
         source=source,
         servo_bus=ServoBusConfig(kind, port, baud, interface, channel, bitrate, timeout, retries),
-        ft_sensor=FtSensorConfig(ft_kind, ft_port, ft_baud),
+        ft_sensor=FtSensorConfig(ft_kind, ft_port, ft_baud, ft_stale),
     )

@@ -557,9 +557,12 @@ def test_body_process_with_a_killed_stopped_and_restarted_brain(tmp_path: Path) 
     keys = Keys(prefix)
     log = tmp_path / "events.jsonl"
     relax_s = 0.5
+    # 250 ms, not the default 100: body, fake brain and this test are three processes on a
+    # shared machine, and a stall of the brain before the kill would rightly hold the robot
+    cmd_timeout_s = 0.25
     body = _python(
         "-c", BODY, "--listen", endpoint, "--prefix", prefix, "--events", str(log),
-        "--cmd-timeout-ms", "100", "--relax-after-ms", str(relax_s * 1e3),
+        "--cmd-timeout-ms", str(cmd_timeout_s * 1e3), "--relax-after-ms", str(relax_s * 1e3),
         "--relax-action", "relax", "--rearm-ramp-s", "0.3",
         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )  # fmt: skip
@@ -602,7 +605,7 @@ def test_body_process_with_a_killed_stopped_and_restarted_brain(tmp_path: Path) 
         hold = _first_after(log, ("watchdog_hold", "brain_lost"), t_kill - 0.01)
         relaxed = _first_after(log, ("relaxed",), t_kill)
         assert hold is not None and relaxed is not None
-        assert hold["wall_time"] - t_kill <= 0.1 + 3 * DT + SLACK_S, hold
+        assert hold["wall_time"] - t_kill <= cmd_timeout_s + 3 * DT + SLACK_S, hold
         assert relax_s - 0.002 <= relaxed["wall_time"] - hold["wall_time"] <= relax_s + 0.2
         assert "relax_action relax" in relaxed["reason"]
 
@@ -648,7 +651,7 @@ def test_body_process_with_a_killed_stopped_and_restarted_brain(tmp_path: Path) 
             relaxed = _first_after(log, ("relaxed",), t_stop)
             assert hold is not None and relaxed is not None
             assert hold["event"] == "watchdog_hold"  # the lease is 1 s: the watchdog is first
-            assert hold["wall_time"] - t_stop <= 0.1 + 3 * DT + SLACK_S, hold
+            assert hold["wall_time"] - t_stop <= cmd_timeout_s + 3 * DT + SLACK_S, hold
             assert relax_s - 0.002 <= relaxed["wall_time"] - hold["wall_time"] <= relax_s + 0.2
         finally:
             b2.send_signal(signal.SIGCONT)

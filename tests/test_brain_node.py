@@ -215,7 +215,12 @@ def _brain(
     prefix: str | None = None,
     enable: bool = True,
     reports: list[tuple[float, str]] | None = None,
+    state_timeout_s: float = 1.0,
 ) -> BrainResult:
+    """A brain run against the fake body.  ``state_timeout_s`` is 1 s unless a test is about
+    it (default 0.15 s): this process runs the fake body and the brain, and a stall of the
+    shared machine must not pass for a hung body."""
+
     def report(line: str) -> None:
         if reports is not None:
             reports.append((time.monotonic(), line))
@@ -228,7 +233,7 @@ def _brain(
         duration_s,
         DT,
         enable=enable,
-        settings=BrainSettings(),
+        settings=BrainSettings(state_timeout_s=state_timeout_s),
         on_report=report,
     )
 
@@ -335,7 +340,14 @@ def test_a_hung_body_is_reported_after_the_state_timeout(
     fake = _fake(q0, hang_after=0.4)
     reports: list[tuple[float, str]] = []
     try:
-        out = _brain(small14, params, fake.endpoint, duration_s=3.0, reports=reports)
+        out = _brain(
+            small14,
+            params,
+            fake.endpoint,
+            duration_s=3.0,
+            reports=reports,
+            state_timeout_s=BrainSettings().state_timeout_s,
+        )
         last_cmd = fake.commands[-1][0]
     finally:
         fake.close()

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -19,7 +20,7 @@ import pytest
 from robot_runtime import session
 from robot_runtime.control.params import ControllerParams, load_params
 from robot_runtime.description import RobotDescription, load_description
-from robot_runtime.hardware import load_hardware
+from robot_runtime.hardware import HardwareConfig, load_hardware
 from robot_runtime.loop import LoopResult
 from sim_backend.emulated import EmulatedOptions
 from sim_backend.faults import parse_fault
@@ -27,6 +28,14 @@ from sim_backend.operator import OperatorProfile
 
 DT = 0.005
 PUSH = OperatorProfile(kind="steady_push", magnitude_n=0.4, start_s=0.5, ramp_s=0.5)
+
+
+def patient(hardware: str) -> HardwareConfig:
+    """``hardware`` with an F/T sensor allowed 1 s of silence (default 0.2 s): for the tests
+    that are not about the sensor, so that a stall of a shared machine is not taken for a
+    stopped stream."""
+    hw = load_hardware(hardware)
+    return replace(hw, ft_sensor=replace(hw.ft_sensor, stale_timeout_ms=1000.0))
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +56,7 @@ def test_push_through_the_wires_steps_like_the_direct_sim(
     duration = 9.0
     direct = session.run_sim_session(small14, params, PUSH, duration, DT)
     wired = session.run_emulated_session(
-        small14, params, load_hardware(hardware), PUSH, duration, DT
+        small14, params, patient(hardware), PUSH, duration, DT, ft_timeout_s=1.0
     )
     assert direct.fault is None and direct.fell is None
     assert wired.fault is None, wired.fault
@@ -74,14 +83,16 @@ def _run_faulted(
     duration: float = 4.0,
 ) -> LoopResult:
     fault = parse_fault(spec, small14.joint_names)
+    about_the_sensor = spec.startswith("ft_")
     return session.run_emulated_session(
         small14,
         params,
-        load_hardware(hardware),
+        load_hardware(hardware) if about_the_sensor else patient(hardware),
         OperatorProfile(),
         duration,
         DT,
         options=EmulatedOptions(faults=(fault,)),
+        ft_timeout_s=None if about_the_sensor else 1.0,
     )
 
 
