@@ -111,6 +111,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="MS",
         help="with --split: the body's command watchdog (default 100 ms)",
     )
+    sim.add_argument(
+        "--state-timeout-ms",
+        type=_positive_ms,
+        metavar="MS",
+        help="with --split: the brain's limit on the body's silence (default 150 ms)",
+    )
 
     emu = sub.add_parser(
         "emulate",

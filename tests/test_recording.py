@@ -145,7 +145,7 @@ def test_split_recording_has_every_command_and_row_and_replays_identically(
 ) -> None:
     from robot_runtime.control.params import load_params
     from robot_runtime.remote.brain_cli import BodyProcess, free_port
-    from robot_runtime.remote.brain_node import run_brain
+    from robot_runtime.remote.brain_node import BrainSettings, run_brain
     from robot_runtime.replay import replay
     from robot_runtime.scenario import load_scenario
     from robot_runtime.transport.keys import Keys
@@ -177,6 +177,8 @@ def test_split_recording_has_every_command_and_row_and_replays_identically(
         brain = run_brain(
             description, params, LinkSettings(connect=(endpoint,)),
             Keys.for_robot(description.name), 6.0, sc.control_dt_s,
+            # patient (default 0.15 s): a stall of the shared machine is not a hung body
+            settings=BrainSettings(state_timeout_s=1.0),
         )  # fmt: skip
         assert brain.result.fault is None, brain.result.fault
         time.sleep(0.3)

@@ -115,10 +115,10 @@ def split_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     )
     assert inproc.returncode == 0, inproc.stderr
     split, wall = run_cli(
-        # The watchdog at 250 ms, not 100: CI machines are shared, and a 100 ms stall of this
-        # test's brain (seen: 96 ms) would rightly hold the robot and end the run.
+        # The watchdog at 250 ms, not 100, and the brain's patience 500 ms, not 150: CI
+        # machines are shared, and a stall (seen: 96 ms) would rightly end the run.
         "sim", "--split", "--scenario", "push_forward", "--out", str(tmp / "split"),
-        "--cmd-timeout-ms", "250", timeout=180.0,
+        "--cmd-timeout-ms", "250", "--state-timeout-ms", "500", timeout=180.0,
     )  # fmt: skip
     return {
         "tmp": tmp,
@@ -175,14 +175,16 @@ def test_split_run_writes_the_outputs_and_the_link_section(split_run: dict[str, 
 
 
 def test_killed_body_brain_stops_commanding_and_reports_within_200_ms(tmp_path: Path) -> None:
-    body, endpoint = start_body(tmp_path)
+    # patient watchdog and state timeout: what is measured is the presence token, and a stall
+    # of the shared machine before the kill must not end the run another way
+    body, endpoint = start_body(tmp_path, "--cmd-timeout-ms", "500")
     brain: subprocess.Popen[str] | None = None
     watch: Link | None = None
     try:
         brain = subprocess.Popen(
             [*CLI, "brain", "--robot", "small14", "--connect", endpoint, "--enable",
              "--scenario", "stand", "--duration", "60", "--out", str(tmp_path / "brain"),
-             "--no-plots"],
+             "--no-plots", "--state-timeout-ms", "1000"],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         assert brain.stderr is not None

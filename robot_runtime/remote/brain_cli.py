@@ -29,7 +29,7 @@ from robot_runtime.errors import ConfigError, LinkError, RobotRuntimeError
 if TYPE_CHECKING:
     from robot_runtime.control.params import ControllerParams
     from robot_runtime.description import RobotDescription
-    from robot_runtime.remote.brain_node import BrainResult
+    from robot_runtime.remote.brain_node import BrainResult, BrainSettings
     from robot_runtime.scenario import Scenario
     from robot_runtime.transport.keys import Keys
     from robot_runtime.transport.link import LinkSettings
@@ -81,6 +81,7 @@ def _add_link_arguments(p: argparse.ArgumentParser, robot_required: bool) -> Non
 def add_brain_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments of ``robot-runtime brain``."""
     from robot_runtime.argtypes import duration as _duration
+    from robot_runtime.argtypes import positive_ms
 
     _add_link_arguments(p, robot_required=True)
     p.add_argument("--controller", help="controller name or TOML path (default: the scenario's)")
@@ -98,6 +99,13 @@ def add_brain_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="enable the body; without it, wait for `robot-runtime enable`",
     )
+    p.add_argument(
+        "--state-timeout-ms",
+        type=positive_ms,
+        metavar="MS",
+        help="no STATE for this long and the body counts as hung (default 150 ms; a killed "
+        "body is noticed at once by its presence token)",
+    )
     p.add_argument("--out", type=Path, help="output folder (default: results/brain-SCENARIO)")
     p.add_argument("--trace-format", choices=("npz", "csv"), default="npz")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
@@ -108,6 +116,16 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments of the service commands (``enable``, ``status``...)."""
     _add_link_arguments(p, robot_required=False)
     p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="wait for the reply (s)")
+
+
+def _brain_settings(args: argparse.Namespace) -> BrainSettings:
+    """The brain's settings from ``--state-timeout-ms`` (``brain``, and ``sim --split``)."""
+    from robot_runtime.remote.brain_node import BrainSettings
+
+    ms = getattr(args, "state_timeout_ms", None)
+    if ms is None:
+        return BrainSettings(enable_timeout_s=None)
+    return BrainSettings(enable_timeout_s=None, state_timeout_s=ms * 1e-3)
 
 
 def _keys(robot: str, prefix: str | None) -> Keys:
@@ -214,8 +232,6 @@ def _brain(
                 flush=True,
             )
 
-    from robot_runtime.remote.brain_node import BrainSettings
-
     try:
         brain = run_brain(
             description,
@@ -225,7 +241,7 @@ def _brain(
             scenario.duration_s,
             scenario.control_dt_s,
             enable=enable,
-            settings=BrainSettings(enable_timeout_s=None),
+            settings=_brain_settings(args),
             on_report=report,
             on_connected=connected,
             progress=progress if show else None,
