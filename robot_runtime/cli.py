@@ -210,6 +210,17 @@ def _parser() -> argparse.ArgumentParser:
 
     sub.add_parser("configs", help="list the robots, controllers and scenarios found")
     _add_remote_parsers(sub)
+    from robot_runtime.operator_run import add_run_arguments
+
+    add_run_arguments(
+        sub.add_parser(
+            "run",
+            help="drive the real robot: guided bring-up, then the closed loop",
+            description="Bring the robot up step by step (ports, scan, calibration, supply, "
+            "bus settings, tare, soft start), then run the controller on the real drivers "
+            "(docs/operator.md). Exit 2 if the bring-up refuses (torque never enabled).",
+        )
+    )
     from robot_runtime.dashboard.cli import add_dashboard_arguments  # imports no rerun/zenoh
 
     add_dashboard_arguments(
@@ -739,6 +750,12 @@ def _cmd_brain(args: argparse.Namespace) -> int:
     return cmd_brain(args)
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from robot_runtime.operator_run import run_operator
+
+    return run_operator(args)
+
+
 def _cmd_dashboard(args: argparse.Namespace) -> int:
     from robot_runtime.dashboard.cli import run_dashboard
 
@@ -799,6 +816,7 @@ def _main(argv: Sequence[str] | None) -> int:
             "configs": _cmd_configs,
             "body": _cmd_body,
             "brain": _cmd_brain,
+            "run": _cmd_run,
             "dashboard": _cmd_dashboard,
             "record": _cmd_record,
             "replay": _cmd_replay,

@@ -31,6 +31,27 @@ FT_SENSORS: dict[str, tuple[str, str]] = {
 }
 
 
+#: hardware config ``kind`` -> (module, function) listing the servos that answer on a bus:
+#: dynamixel ``scan(url, bauds, *, ids)``, mitcan ``probe(interface, channel, ids)``
+SERVO_SCANNERS: dict[str, tuple[str, str]] = {
+    "dynamixel": ("drivers.dynamixel.bus", "scan"),
+    "mitcan": ("drivers.mitcan.bus", "probe"),
+}
+#: the bus doctor: ``diagnose(bus, description, port, control_rate_hz)``
+BUS_DOCTOR = ("drivers.doctor", "diagnose")
+
+
+def servo_scanner(kind: str) -> Callable[..., Any]:
+    """The scan function of the servo bus of hardware ``kind`` (errors as
+    :func:`body_backend`)."""
+    return _import("servo scanner", SERVO_SCANNERS, kind)
+
+
+def bus_doctor() -> Callable[..., Any]:
+    """The bus doctor's ``diagnose`` (return delay, USB latency timer, loop rate)."""
+    return _import("bus doctor", {"dynamixel": BUS_DOCTOR}, "dynamixel")
+
+
 #: the sim backend's operator-profile parser: ``f(table, *, seed, envelope_n)``
 OPERATOR_PARSER = ("sim_backend.operator", "parse_operator")
 

@@ -330,7 +330,11 @@ def run_emulated_session(
                 controller=controller,
                 realtime=True,
                 progress=progress,
-                ft_timeout_s=FT_TIMEOUT_S if ft_timeout_s is None else ft_timeout_s,
+                ft_timeout_s=(
+                    max(FT_TIMEOUT_S, hardware.ft_sensor.stale_timeout_ms * 1e-3)
+                    if ft_timeout_s is None
+                    else ft_timeout_s
+                ),
                 protection=Protection.from_description(description),
             )
         finally:

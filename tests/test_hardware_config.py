@@ -32,9 +32,10 @@ def write(tmp_path: Path, kind: str = "ft300", extra: str = "") -> Path:
 
 
 @pytest.mark.parametrize("name", SHIPPED)
-def test_shipped_configs_load_with_the_default_staleness(name: str) -> None:
+def test_shipped_configs_load(name: str) -> None:
     hw = load_hardware(name)
-    assert hw.ft_sensor.stale_timeout_ms == 200.0
+    # real sensors: the default; the emulators stream from a Python thread and get more
+    assert hw.ft_sensor.stale_timeout_ms == (500.0 if name.startswith("emulated") else 200.0)
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,372 @@
+"""``robot-runtime run``: drive the real robot in one process (docs/operator.md).
+
+A guided bring-up (:mod:`robot_runtime.bringup`), each step printed with ✓/✗ and its words,
+then the closed loop on the real drivers, with a status line about every 0.5 s.  Any refusal
+exits 2 with the reason, before torque is ever enabled.  Ctrl-C holds the robot, then turns
+torque off and writes ``summary.json`` and the trace into ``--out`` as ``sim`` does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robot_runtime import bringup
+from robot_runtime.argtypes import duration as positive_duration
+from robot_runtime.body import Body, BodyEvent, Observation
+from robot_runtime.errors import ConfigError
+from robot_runtime.loop import FT_TIMEOUT_S, TruthSample, trace_columns
+from robot_runtime.safety import SafetyStage
+
+FloatArray = NDArray[np.float64]
+
+EXIT_OK = 0
+EXIT_FAULT = 1
+EXIT_REFUSED = 2
+#: Without --duration the run lasts until Ctrl-C, at most this long (the trace is preallocated).
+MAX_DURATION_S = 600.0
+#: Seconds between two status lines.
+STATUS_EVERY_S = 0.5
+#: Seconds the robot is held after Ctrl-C before torque goes off.
+HOLD_S = 0.5
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``robot-runtime run``."""
+    parser.add_argument("--robot", default="small14", help="robot name or TOML path")
+    parser.add_argument("--hardware", required=True, help="hardware config name or TOML path")
+    parser.add_argument("--calib", type=Path, help="calibration file to verify and drive with")
+    parser.add_argument(
+        "--emulated",
+        type=Path,
+        metavar="FILE",
+        help="take the ports from the JSON line `robot-runtime emulate` wrote",
+    )
+    parser.add_argument(
+        "--yes", action="store_true", help="do not ask the operator to confirm the F/T tare"
+    )
+    parser.add_argument(
+        "--duration",
+        type=positive_duration,
+        metavar="S",
+        help=f"control for S seconds (default: until Ctrl-C, at most {MAX_DURATION_S:.0f})",
+    )
+    parser.add_argument("--out", type=Path, help="output folder (default: results/run)")
+    parser.add_argument(
+        "--scenario", help="scenario whose controller and control period to use (name or TOML)"
+    )
+    parser.add_argument(
+        "--controller", help="controller name or TOML path (default: the scenario's, or small14)"
+    )
+    parser.add_argument(
+        "--trace-format", choices=("npz", "csv"), default="npz", help="trace file format"
+    )
+
+
+class WallPlant:
+    """Time on the wall clock: on hardware nothing advances but time; the truth is unknown.
+
+    :meth:`request_stop` makes the next :meth:`truth` report a stop, which ends the loop
+    through its own path (the body is disabled there; :class:`BroughtUpBody` holds first).
+    """
+
+    STOP = "operator stop (Ctrl-C)"
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
+        self.stop = threading.Event()
+
+    @property
+    def time_s(self) -> float:
+        """Seconds on the monotonic clock."""
+        return self._clock()
+
+    def advance(self, dt: float) -> None:
+        """Nothing: the loop paces itself in real time."""
+
+    def truth(self, out: TruthSample) -> None:
+        """No simulator: everything stays NaN; a requested stop is reported as ``fell``."""
+        if self.stop.is_set():
+            out.fell = self.STOP
+
+    def request_stop(self) -> None:
+        """End the run at the next tick (Ctrl-C)."""
+        self.stop.set()
+
+
+class BroughtUpBody:
+    """A :class:`Body` the bring-up already configured and enabled, for ``run_closed_loop``:
+    ``configure`` does nothing, ``enable`` re-syncs the safety stage to the measured pose
+    (torque is already on), and ``disable`` after an operator stop holds first."""
+
+    def __init__(self, body: Body, plant: WallPlant, hold_s: float = HOLD_S) -> None:
+        self.inner = body
+        self.plant = plant
+        self.hold_s = hold_s
+
+    @property
+    def safety(self) -> SafetyStage:
+        return self.inner.safety
+
+    @property
+    def sensor(self) -> Any:
+        return self.inner.sensor
+
+    @property
+    def events(self) -> list[BodyEvent]:
+        return self.inner.events
+
+    def configure(self, t: float = math.nan) -> None:
+        self.inner.events.append(BodyEvent(t, "configured", "by the bring-up"))
+
+    def enable(self, t: float = math.nan) -> None:
+        self.inner.safety.resync(self.inner.bus.read().position_rad)
+        self.inner.events.append(BodyEvent(t, "enabled", "torque on since the soft start"))
+
+    def read(self, t: float = math.nan) -> Observation:
+        return self.inner.read(t)
+
+    def write(self, requested_rad: FloatArray, dt: float) -> FloatArray:
+        return self.inner.write(requested_rad, dt)
+
+    def hold(self, t: float, reason: str) -> None:
+        self.inner.hold(t, reason)
+
+    def disable(self, t: float = math.nan, reason: str = "disabled") -> None:
+        if self.plant.stop.is_set():
+            self.inner.hold(t, WallPlant.STOP)
+            deadline = time.monotonic() + self.hold_s
+            while time.monotonic() < deadline:
+                self.inner.write(self.inner.safety.last_sent, 0.02)
+                time.sleep(0.02)
+            reason = f"{WallPlant.STOP}: held {self.hold_s:.1f} s, then torque off"
+        self.inner.disable(t, reason)
+
+    def estop(self, t: float = math.nan, reason: str = "e-stop") -> None:
+        self.inner.estop(t, reason)
+
+
+def status_printer(
+    joint_names: tuple[str, ...],
+    print_line: Callable[[str], None],
+    every_s: float = STATUS_EVERY_S,
+    clock: Callable[[], float] = time.monotonic,
+) -> Callable[[FloatArray], None]:
+    """A per-tick hook printing one status line every ``every_s``: state, steps, bar force,
+    stability margin, hottest joint, loop rate."""
+    cols = trace_columns(joint_names)
+    i = {c: cols.index(c) for c in ("t", "phase", "step_count", "f_x", "margin_static")}
+    i_period = cols.index("period_us")
+    temp0 = cols.index(f"temp_{joint_names[0]}")
+    n_j = len(joint_names)
+    last = [-math.inf]
+    periods: list[float] = []
+
+    def hook(row: FloatArray) -> None:
+        p = float(row[i_period])
+        if math.isfinite(p) and p > 0:
+            periods.append(p)
+        now = clock()
+        if now - last[0] < every_s:
+            return
+        last[0] = now
+        temps = row[temp0 : temp0 + n_j]
+        if np.isfinite(temps).any():
+            k = int(np.nanargmax(temps))
+            hot = f"{joint_names[k]} {temps[k]:.1f} °C"
+        else:
+            hot = "n/a"
+        rate = 1e6 / float(np.median(periods)) if periods else math.nan
+        periods.clear()
+        state = "double support" if row[i["phase"]] == 0 else "stepping"
+        print_line(
+            f"  t {row[i['t']]:6.1f} s | {state:<14} | steps {int(row[i['step_count']]):3d} | "
+            f"bar f_x {row[i['f_x']]:+6.2f} N | margin {row[i['margin_static']]:+.3f} m | "
+            f"hottest {hot} | {rate:5.0f} Hz"
+        )
+
+    return hook
+
+
+def run_operator(args: argparse.Namespace) -> int:
+    """``robot-runtime run``; returns the exit status (0 ok, 1 fault in the run, 2 refused)."""
+    from robot_runtime import report, session
+    from robot_runtime.cli import _hardware_from
+    from robot_runtime.control.paper import PaperController
+    from robot_runtime.control.params import load_params
+    from robot_runtime.control.whole_body import initial_pose
+    from robot_runtime.description import load_description
+    from robot_runtime.loop import SensorMount, run_closed_loop
+    from robot_runtime.model.sagittal import SagittalModel
+    from robot_runtime.protection import Protection
+    from robot_runtime.registry import bus_doctor, servo_scanner
+
+    out = print
+    description = load_description(args.robot)
+    controller_name = args.controller or "small14"
+    dt = 0.005
+    scenario_name = "run"
+    if args.scenario:
+        from robot_runtime.scenario import load_scenario
+
+        sc = load_scenario(args.scenario)
+        controller_name = args.controller or sc.controller
+        dt = sc.control_dt_s
+        scenario_name = sc.name
+    params = load_params(controller_name)
+    hardware = _hardware_from(args)
+    calibration = None
+    if args.calib is not None:
+        from calib import fileio
+
+        calibration = fileio.load_calibration(args.calib, description)
+    folder: Path = args.out or Path("results") / "run"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(str(folder), "", None, f"cannot create the output folder: {exc}") from exc
+    duration = args.duration if args.duration is not None else MAX_DURATION_S
+
+    out(f"bring-up of {description.name} on {hardware.name} ({hardware.source})")
+    body = session.make_hardware_body(description, hardware, calibration)
+    protection = Protection.from_description(description)
+    expected = bringup.expected_servos(description)
+
+    def refuse(step: bringup.StepResult) -> int:
+        out(step.line())
+        for _t, event, reason in body.close_quietly():
+            out(f"  ({event}: {reason})")
+        out("robot-runtime: refused: " + step.words)
+        return EXIT_REFUSED
+
+    try:
+        step, found = bringup.open_ports(
+            hardware, expected, body.sensor, servo_scanner(hardware.servo_bus.kind)
+        )
+        if not step.ok:
+            return refuse(step)
+        out(step.line())
+        step = bringup.check_scan(expected, found)
+        if not step.ok:
+            return refuse(step)
+        out(step.line())
+        from robot_runtime.errors import HalError
+
+        try:
+            body.bus.configure()
+        except HalError as exc:
+            return refuse(bringup.StepResult("configure the servos", False, str(exc)))
+        if calibration is not None:
+            from calib import procedures
+
+            step = bringup.check_calibration(
+                procedures.verify(calibration, body.bus, description), str(args.calib)
+            )
+        else:
+            step = bringup.check_calibration(None)
+        if not step.ok:
+            return refuse(step)
+        out(step.line())
+        states = body.bus.read()
+        step = bringup.check_supply(
+            body.bus.joint_names,
+            description.servo.model if description.servo is not None else None,
+            states.voltage_v,
+            states.temperature_c,
+            [lim.temp_warn_c for lim in protection.limits],
+        )
+        if not step.ok:
+            return refuse(step)
+        out(step.line())
+        doctor = None
+        if hardware.servo_bus.kind == "dynamixel":
+            doctor = bus_doctor()(body.bus, description, hardware.servo_bus.port, 1.0 / dt)
+        step = bringup.check_bus_settings(doctor)
+        if not step.ok:
+            return refuse(step)
+        out(step.line())
+        step = bringup.confirm_tare(args.yes, input)
+        if not step.ok:
+            return refuse(step)
+        out(step.line())
+
+        controller = PaperController(SagittalModel.from_description(description), params)
+        _hip, q0 = initial_pose(description, controller)
+        step = bringup.soft_start(body, q0, dt)
+        out(step.line())
+        if not step.ok:
+            body.close_quietly()
+            return EXIT_FAULT
+
+    except BaseException:
+        body.close_quietly()  # Ctrl-C or an error during the bring-up: torque off
+        raise
+    plant = WallPlant()
+    wrapped = BroughtUpBody(body, plant)
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+
+        def on_sigint(signum: int, frame: FrameType | None) -> None:
+            plant.request_stop()
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C: e-stop
+
+        previous = signal.signal(signal.SIGINT, on_sigint)
+    out(
+        f"✓ control: {controller_name} at {1.0 / dt:.0f} Hz for "
+        + (f"{args.duration:.1f} s" if args.duration is not None else "until Ctrl-C")
+        + " (tares the F/T sensor first)"
+    )
+    try:
+        result = run_closed_loop(
+            description,
+            params,
+            wrapped,
+            plant,
+            SensorMount.for_description(description),
+            duration,
+            dt,
+            controller=controller,
+            realtime=True,
+            on_tick=status_printer(description.joint_names, out),
+            protection=protection,
+            ft_timeout_s=max(FT_TIMEOUT_S, hardware.ft_sensor.stale_timeout_ms * 1e-3),
+        )
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+        closing = body.close_quietly()
+    result.events.extend(closing)
+    if result.fell == WallPlant.STOP:
+        result.fell = None
+        result.fall_time_s = None
+        out("  stopped by the operator: held, then torque off")
+    with warnings.catch_warnings():  # the truth columns are all NaN on hardware
+        warnings.simplefilter("ignore", RuntimeWarning)
+        summary = session.summarise_session(result, params, description.name, scenario_name, dt)
+    summary["hardware"] = hardware.name
+    summary["bringup"] = "ok"
+    written = [
+        report.write_summary(folder, summary),
+        session.write_session_trace(folder, result, args.trace_format),
+    ]
+    status = summary["status"]
+    out(
+        f"{'✓' if status == 'ok' else '✗'} run: {status}, {summary['duration_s']:.1f} s, "
+        f"{summary['step_count']} steps"
+        + (f"; fault: {summary['fault']}" if summary["fault"] else "")
+    )
+    out(f"  results in {folder}/: " + ", ".join(p.name for p in written))
+    sys.stdout.flush()
+    return EXIT_OK if status == "ok" else EXIT_FAULT

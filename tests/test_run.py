@@ -1,0 +1,349 @@
+"""``robot-runtime run``: the guided bring-up and the closed loop, against the emulated robot
+started in-process (MuJoCo behind byte-exact emulators, stepped in real time by a thread as
+``robot-runtime emulate`` does), and the pure checks of :mod:`robot_runtime.bringup`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from robot_runtime import bringup
+from robot_runtime.body import Body
+from robot_runtime.control.paper import PaperController
+from robot_runtime.control.params import load_params
+from robot_runtime.control.whole_body import initial_pose
+from robot_runtime.description import RobotDescription, load_description
+from robot_runtime.hardware import load_hardware
+from robot_runtime.model.sagittal import SagittalModel
+from robot_runtime.operator_run import EXIT_OK, EXIT_REFUSED, add_run_arguments, run_operator
+from sim_backend.emulated import EmulatedOptions, EmulatedRobot, start_emulated, wait_forever
+from sim_backend.emulators.dynamixel import DynamixelEmulator
+from sim_backend.operator import OperatorProfile
+
+HARDWARE = "emulated-dynamixel"
+
+
+@dataclass
+class Emulated:
+    robot: EmulatedRobot
+    ports: Path
+    description: RobotDescription
+    stop: threading.Event = field(default_factory=threading.Event)
+
+    def joint_of(self, servo_id: int) -> str:
+        return next(j.name for j in self.description.joints if j.servo_id == servo_id)
+
+    @property
+    def servos(self) -> DynamixelEmulator:
+        emu = self.robot.servo_emulator
+        assert isinstance(emu, DynamixelEmulator)
+        return emu
+
+    def any_torque_on(self) -> bool:
+        return any(self.servos.torque_enabled(i) for i in self.servos.servo_ids())
+
+
+@pytest.fixture
+def emulated(tmp_path: Path) -> Iterator[Emulated]:
+    description = load_description("small14")
+    controller = PaperController(
+        SagittalModel.from_description(description), load_params("small14")
+    )
+    hip, q0 = initial_pose(description, controller)
+    robot = start_emulated(
+        description,
+        load_hardware(HARDWARE),
+        OperatorProfile(),
+        0.005,
+        hip,
+        q0,
+        EmulatedOptions(),
+    )
+    ports = tmp_path / "ports.json"
+    ports.write_text(json.dumps(robot.ports()) + "\n")
+    emu = Emulated(robot, ports, description)
+    stepper = threading.Thread(target=wait_forever, args=(emu.stop, robot, 0.005), daemon=True)
+    stepper.start()
+    try:
+        yield emu
+    finally:
+        emu.stop.set()
+        stepper.join(timeout=10)
+        robot.close()
+
+
+def _args(emu: Emulated, out: Path, *extra: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_run_arguments(parser)
+    return parser.parse_args(
+        ["--hardware", HARDWARE, "--emulated", str(emu.ports), "--out", str(out), *extra]
+    )
+
+
+@pytest.fixture
+def no_enable(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fail the test if anything enables torque through the body."""
+
+    def refuse(self: Body, t: float = math.nan) -> None:
+        raise AssertionError("torque was enabled")
+
+    monkeypatch.setattr(Body, "enable", refuse)
+
+
+@pytest.mark.slow
+def test_run_brings_up_runs_and_writes_summary(
+    emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    rc = run_operator(_args(emulated, out, "--yes", "--duration", "4"))
+    text = capsys.readouterr().out
+    assert rc == EXIT_OK, text
+    for step in (
+        "open the ports",
+        "scan",
+        "calibration",
+        "supply and temperatures",
+        "bus settings",
+        "F/T tare",
+        "soft start",
+        "control",
+        "run: ok",
+    ):
+        assert f"✓ {step}" in text, text
+    assert "✗" not in text
+    assert "firmware v" in text
+    status = [line for line in text.splitlines() if "| steps" in line]
+    assert len(status) >= 4  # about every 0.5 s over 4 s
+    assert "hottest" in status[0] and "Hz" in status[0]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok"
+    assert summary["duration_s"] == pytest.approx(4.0)
+    assert summary["hardware"] == HARDWARE
+    assert (out / "trace.npz").exists()
+    assert not emulated.any_torque_on()  # torque off at the end
+
+
+@pytest.mark.slow
+def test_ctrl_c_holds_then_turns_torque_off(
+    emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    rc_box: list[int] = []
+    started = threading.Event()
+
+    def interrupt_when_running() -> None:
+        while not started.is_set():
+            if out.exists() and emulated.any_torque_on():
+                started.set()
+            else:
+                threading.Event().wait(0.05)
+        threading.Event().wait(5.0)  # past the soft start, into control
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=interrupt_when_running, daemon=True).start()
+    rc_box.append(run_operator(_args(emulated, out, "--yes")))
+    text = capsys.readouterr().out
+    assert rc_box == [EXIT_OK], text
+    assert "stopped by the operator" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok"
+    assert 1.0 < summary["duration_s"] < 60.0
+    events = [e["event"] for e in summary["events"]]
+    assert "hold" in events and "torque_off" in events
+    assert events.index("hold") < events.index("torque_off")
+    assert not emulated.any_torque_on()
+
+
+def _refused(emu: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str], *extra: str) -> str:
+    rc = run_operator(_args(emu, tmp_path / "out", "--yes", "--duration", "2", *extra))
+    text = capsys.readouterr().out
+    assert rc == EXIT_REFUSED, text
+    assert "refused" in text
+    assert not (tmp_path / "out" / "summary.json").exists()
+    assert not emu.any_torque_on()
+    return text
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("no_enable")
+def test_refuses_a_missing_servo(
+    emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    emulated.servos.remove_servo(5)
+    text = _refused(emulated, tmp_path, capsys)
+    assert f"✗ scan: joint {emulated.joint_of(5)}: no servo answers at id 5" in text
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("no_enable")
+def test_refuses_a_wrong_model(
+    emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import dataclasses
+
+    servo = next(s for s in emulated.servos._servos if s.sid == 3)
+    servo.table = dataclasses.replace(servo.table, number=1200)  # answers ping as an XL330
+    text = _refused(emulated, tmp_path, capsys)
+    assert (
+        f"✗ scan: joint {emulated.joint_of(3)}: servo id 3 is a XL330-M288, the description "
+        "says XL430-W250" in text
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("no_enable")
+def test_refuses_a_voltage_out_of_range(
+    emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    servo = emulated.servos._servos[6]
+    servo.voltage_units = 55  # 5.5 V: an XL430 on a 5 V supply
+    text = _refused(emulated, tmp_path, capsys)
+    joint = emulated.joint_of(servo.sid)
+    assert f"✗ supply and temperatures: joint {joint}: input voltage 5.5 V outside 6.5-12.0 V" in (
+        text
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("no_enable")
+def test_refuses_a_description_with_an_extra_servo(
+    emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    robot = tmp_path / "small14_extra.toml"
+    text = (Path(__file__).resolve().parents[1] / "configs/robots/small14.toml").read_text()
+    robot.write_text(text.replace("servo_id = 14", "servo_id = 20", 1))
+    out = _refused(emulated, tmp_path, capsys, "--robot", str(robot))
+    joint = next(j.name for j in load_description(str(robot)).joints if j.servo_id == 20)
+    assert f"joint {joint}: no servo answers at id 20" in out
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("no_enable")
+def test_refuses_when_the_operator_does_not_confirm_the_tare(
+    emulated: Emulated,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr("builtins.input", lambda prompt: "n")
+    rc = run_operator(_args(emulated, tmp_path / "out", "--duration", "2"))
+    text = capsys.readouterr().out
+    assert rc == EXIT_REFUSED
+    assert "✗ F/T tare: the operator did not confirm" in text
+    assert not emulated.any_torque_on()
+
+
+# ---------------------------------------------------------------------- pure checks
+
+EXPECTED = {"J1": (1, "XL430-W250"), "J2": (2, "XL430-W250")}
+
+
+def test_check_scan_names_the_joint_and_both_models() -> None:
+    ok = bringup.check_scan(
+        EXPECTED, [bringup.Found(1, "XL430-W250", 46), bringup.Found(2, "XL430-W250", 46)]
+    )
+    assert ok.ok and "2 of 2" in ok.words and "v46" in ok.words
+    missing = bringup.check_scan(EXPECTED, [bringup.Found(1, "XL430-W250", 46)])
+    assert not missing.ok and "joint J2: no servo answers at id 2" in missing.words
+    wrong = bringup.check_scan(
+        EXPECTED, [bringup.Found(1, "XL430-W250", 46), bringup.Found(2, "XL330-M288", 46)]
+    )
+    assert not wrong.ok
+    assert "joint J2: servo id 2 is a XL330-M288, the description says XL430-W250" in wrong.words
+    assert wrong.line().startswith("✗ scan: ")
+
+
+def test_check_supply_voltage_and_temperature() -> None:
+    names = ("J1", "J2")
+    warn = [57.0, 57.0]
+    good = bringup.check_supply(
+        names, "XL430-W250", np.array([11.1, 11.0]), np.array([30, 31.0]), warn
+    )
+    assert good.ok and "hottest J2 31.0" in good.words
+    low = bringup.check_supply(
+        names, "XL430-W250", np.array([11.1, 5.0]), np.array([30, 31.0]), warn
+    )
+    assert not low.ok and "joint J2: input voltage 5.0 V outside 6.5-12.0 V" in low.words
+    high = bringup.check_supply(
+        names, "XL330-M288", np.array([7.4, 5.0]), np.array([30, 31.0]), warn
+    )
+    assert not high.ok and "joint J1: input voltage 7.4 V outside 3.7-6.0 V" in high.words
+    hot = bringup.check_supply(
+        names, "XL430-W250", np.array([11.1, 11.1]), np.array([58, 31.0]), warn
+    )
+    assert not hot.ok and "joint J1: temperature 58.0 °C" in hot.words
+    unknown = bringup.check_supply(names, None, np.full(2, math.nan), np.full(2, math.nan), warn)
+    assert unknown.ok and "not reported" in unknown.words
+    assert bringup.voltage_range("XM430-W350") == (10.0, 14.8)
+    assert bringup.voltage_range("AK80-9") is None
+
+
+@dataclass
+class _Doctor:
+    problems: list[str]
+    return_delay_us: dict[str, float]
+    latency_timer_ms: float | None
+    predicted_rate_hz: float = 230.0
+
+
+def test_check_bus_settings_refuses_with_the_fix() -> None:
+    ok = bringup.check_bus_settings(_Doctor([], {"J1": 0.0}, 1.0))
+    assert ok.ok and "latency timer 1 ms" in ok.words
+    slow = bringup.check_bus_settings(
+        _Doctor(
+            ["the USB adapter's latency timer is 16 ms: ... Fix: `echo 1 | sudo tee`"], {}, 16.0
+        )
+    )
+    assert not slow.ok and "Fix" in slow.words
+    rate = bringup.check_bus_settings(
+        _Doctor(["the bus allows 150 Hz, less than"], {}, None, 150.0)
+    )
+    assert rate.ok and "warning" in rate.words
+    assert bringup.check_bus_settings(None).ok
+
+
+def test_confirm_tare() -> None:
+    assert bringup.confirm_tare(True, lambda q: "n").ok
+    assert bringup.confirm_tare(False, lambda q: "yes").ok
+    assert not bringup.confirm_tare(False, lambda q: "").ok
+
+    def eof(q: str) -> str:
+        raise EOFError
+
+    assert not bringup.confirm_tare(False, eof).ok
+
+
+@dataclass
+class _Check:
+    joint: str
+    problems: tuple[str, ...]
+
+
+@dataclass
+class _Report:
+    ok: bool
+    robot_id: str
+    problems: tuple[str, ...] = ()
+    checks: tuple[Any, ...] = ()
+
+
+def test_check_calibration_names_the_joint() -> None:
+    assert bringup.check_calibration(None).ok
+    assert bringup.check_calibration(_Report(True, "small14-001")).ok
+    bad = bringup.check_calibration(
+        _Report(
+            False, "small14-001", checks=(_Check("J4", ("present position 1.2 rad is outside",)),)
+        )
+    )
+    assert not bad.ok and "joint J4: present position" in bad.words
