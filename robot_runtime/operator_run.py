@@ -73,6 +73,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--trace-format", choices=("npz", "csv"), default="npz", help="trace file format"
     )
+    parser.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE",
+        help="record every observation, command and trace row of the run (docs/recording.md); "
+        "complete up to the moment the run stops",
+    )
 
 
 class WallPlant:
@@ -328,25 +335,54 @@ def run_operator(args: argparse.Namespace) -> int:
         + (f"{args.duration:.1f} s" if args.duration is not None else "until Ctrl-C")
         + " (tares the F/T sensor first)"
     )
+    status_line = status_printer(description.joint_names, out)
+    on_tick = status_line
+    loop_body: Any = wrapped
+    rec = None
+    ft_timeout = max(FT_TIMEOUT_S, hardware.ft_sensor.stale_timeout_ms * 1e-3)
+    if args.record is not None:
+        from robot_runtime.recording import attach_recording
+
+        rec = attach_recording(
+            args.record,
+            description,
+            params,
+            scenario_name,
+            control_dt_s=dt,
+            duration_s=duration,
+            clock="realtime",
+            mount=SensorMount.for_description(description),
+            ft_timeout_s=ft_timeout,
+        )
+        loop_body = rec.wrap_body(wrapped)
+        record_row = rec.on_tick
+
+        def on_tick(row: NDArray[np.float64]) -> None:
+            record_row(row)
+            status_line(row)
+
+    result = None
     try:
         result = run_closed_loop(
             description,
             params,
-            wrapped,
+            loop_body,
             plant,
             SensorMount.for_description(description),
             duration,
             dt,
             controller=controller,
             realtime=True,
-            on_tick=status_printer(description.joint_names, out),
+            on_tick=on_tick,
             protection=protection,
-            ft_timeout_s=max(FT_TIMEOUT_S, hardware.ft_sensor.stale_timeout_ms * 1e-3),
+            ft_timeout_s=ft_timeout,
         )
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
         closing = body.close_quietly()
+        if rec is not None:
+            rec.close(result)  # complete up to where the run stopped
     result.events.extend(closing)
     if result.fell == WallPlant.STOP:
         result.fell = None

@@ -106,7 +106,8 @@ def test_run_brings_up_runs_and_writes_summary(
     emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "out"
-    rc = run_operator(_args(emulated, out, "--yes", "--duration", "4"))
+    rec_path = tmp_path / "run.rrlog"
+    rc = run_operator(_args(emulated, out, "--yes", "--duration", "4", "--record", str(rec_path)))
     text = capsys.readouterr().out
     assert rc == EXIT_OK, text
     for step in (
@@ -132,6 +133,16 @@ def test_run_brings_up_runs_and_writes_summary(
     assert summary["hardware"] == HARDWARE
     assert (out / "trace.npz").exists()
     assert not emulated.any_torque_on()  # torque off at the end
+    # the recording holds every tick of the run, whole, and how it ended
+    from robot_runtime.recording import read_recording
+
+    rec = read_recording(rec_path)
+    assert rec.tail is None
+    counts = rec.counts()
+    ticks = round(4.0 * 200)
+    assert counts["telemetry"] == ticks
+    assert counts["state"] >= ticks and counts["command"] >= ticks
+    assert counts["event"] >= 1
 
 
 @pytest.mark.slow
