@@ -310,7 +310,8 @@ def test_service_commands_and_a_brain_that_waits_for_enable(tmp_path: Path) -> N
         assert done.returncode == 0 and done.stdout.startswith("tare: ok"), done
         brain = subprocess.Popen(
             [*CLI, "brain", "--robot", "small14", "--connect", endpoint, "--scenario", "stand",
-             "--duration", "1", "--out", str(tmp_path / "brain"), "--no-plots"],
+             "--duration", "1", "--out", str(tmp_path / "brain"), "--no-plots",
+             "--state-timeout-ms", "1000"],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         assert brain.stderr is not None
