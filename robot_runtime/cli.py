@@ -744,42 +744,6 @@ def _cmd_body(args: argparse.Namespace) -> int:
         return EXIT_USAGE
 
 
-def _cmd_brain(args: argparse.Namespace) -> int:
-    from robot_runtime.remote.brain_cli import cmd_brain
-
-    return cmd_brain(args)
-
-
-def _cmd_run(args: argparse.Namespace) -> int:
-    from robot_runtime.operator_run import run_operator
-
-    return run_operator(args)
-
-
-def _cmd_dashboard(args: argparse.Namespace) -> int:
-    from robot_runtime.dashboard.cli import run_dashboard
-
-    return run_dashboard(args)
-
-
-def _cmd_record(args: argparse.Namespace) -> int:
-    from robot_runtime.recording_cli import run_record
-
-    return run_record(args)
-
-
-def _cmd_replay(args: argparse.Namespace) -> int:
-    from robot_runtime.recording_cli import run_replay
-
-    return run_replay(args)
-
-
-def _cmd_service(args: argparse.Namespace) -> int:
-    from robot_runtime.remote.brain_cli import cmd_service
-
-    return cmd_service(args)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``robot-runtime`` console script; returns the exit status.
 
@@ -796,6 +760,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.flush()
         os._exit(status)
     return status
+
+
+def _lazy(module: str, name: str) -> Callable[[argparse.Namespace], int]:
+    """A command whose module is imported only when it runs (zenoh, rerun, the drivers)."""
+
+    def command(args: argparse.Namespace) -> int:
+        import importlib
+
+        run: Callable[[argparse.Namespace], int] = getattr(importlib.import_module(module), name)
+        return run(args)
+
+    return command
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -815,14 +791,14 @@ def _main(argv: Sequence[str] | None) -> int:
             "calibrate": _cmd_calibrate,
             "configs": _cmd_configs,
             "body": _cmd_body,
-            "brain": _cmd_brain,
-            "run": _cmd_run,
-            "dashboard": _cmd_dashboard,
-            "record": _cmd_record,
-            "replay": _cmd_replay,
+            "brain": _lazy("robot_runtime.remote.brain_cli", "cmd_brain"),
+            "run": _lazy("robot_runtime.operator_run", "run_operator"),
+            "dashboard": _lazy("robot_runtime.dashboard.cli", "run_dashboard"),
+            "record": _lazy("robot_runtime.recording_cli", "run_record"),
+            "replay": _lazy("robot_runtime.recording_cli", "run_replay"),
         }
         if args.command in _SERVICE_COMMANDS:
-            return _cmd_service(args)
+            return _lazy("robot_runtime.remote.brain_cli", "cmd_service")(args)
         return commands[args.command](args)
     except ConfigError as exc:
         print(f"robot-runtime: error: {exc}", file=sys.stderr)

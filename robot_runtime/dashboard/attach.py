@@ -35,10 +35,6 @@ READY_TIMEOUT_S = 30.0
 #: How long the dashboard's count may stand still before :meth:`DashboardAttachment.close`
 #: stops waiting for rows that were dropped on the way (s).
 STALL_S = 2.0
-#: Zenoh batches queued per priority on the publishing side (zenoh's default 2, its maximum
-#: 16): a lockstep run publishes thousands of rows a second, and the queue absorbs the
-#: moments the dashboard's side reads slowly before DROP congestion control drops a row.
-TX_QUEUE_BATCHES = 16
 
 
 def _free_port() -> int:
@@ -162,21 +158,10 @@ class DashboardAttachment:
 
 
 def _publishing_link(endpoint: str, keys: Keys) -> Link:
-    """The sim's session: listens on ``endpoint`` (loopback), deeper publishing queues."""
-    import json
-    import os
-    import tempfile
-
-    text = json.dumps({"transport": {"link": {"tx": {"queue": {"size": {
-        p: TX_QUEUE_BATCHES for p in ("data_high", "data", "data_low")
-    }}}}}})  # fmt: skip
-    fd, name = tempfile.mkstemp(suffix=".json5", prefix="robot_runtime_attach_")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        return Link(LinkSettings(listen=(endpoint,), config_file=Path(name)), keys, "brain")
-    finally:
-        os.unlink(name)
+    """The sim's session, listening on ``endpoint`` (loopback); its publishing queues are
+    the deep ones every link gets (``link.TX_QUEUE_BATCHES``), which a lockstep run that
+    publishes thousands of rows a second needs."""
+    return Link(LinkSettings(listen=(endpoint,)), keys, "brain")
 
 
 def dashboard_args(target: str) -> tuple[str, list[str]]:
