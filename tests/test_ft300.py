@@ -585,6 +585,30 @@ def test_a_sensor_left_streaming_is_stopped_then_configured(world: SimWorld) -> 
             sensor.close()
 
 
+def test_a_lost_start_echo_is_confirmed_by_the_stream(world: SimWorld) -> None:
+    # the echo of the start is lost (a late reply on a stalled host looks the same): the sensor
+    # streams and ignores Modbus, so a blind retry would read stream bytes as a bad echo
+    with Ft300Emulator(world, lose_start_echo=True) as emu:
+        sensor = Ft300Sensor(emu.port, reply_timeout_s=0.05)
+        try:
+            sensor.configure()
+            assert not emu.lose_start_echo  # the fault was used
+            assert emu.streaming
+            assert emu.requests_served == 4  # firmware, serial, year, one start: no retry
+            assert _wait(lambda: sensor.frames_received >= 3, 2.0)
+        finally:
+            sensor.close()
+
+
+def test_a_start_without_echo_or_stream_is_a_named_error(world: SimWorld) -> None:
+    with Ft300Emulator(world, lose_start_echo=True, stream_stops_after_s=0.0) as emu:
+        sensor = Ft300Sensor(emu.port, reply_timeout_s=0.05)
+        with pytest.raises(CommunicationError, match="no echo and no stream") as info:
+            sensor.configure()
+        assert emu.port in str(info.value) and "register 410" in str(info.value)
+        sensor.close()
+
+
 def test_stream_that_stops_gives_a_stale_stamp_then_a_named_error(world: SimWorld) -> None:
     # generous margins: the machine is shared, and only the order of events is under test
     with Ft300Emulator(world, stream_stops_after_s=0.15) as emu:

@@ -41,6 +41,9 @@ T = TypeVar("T")
 
 #: Exceptions pyserial raises for a port that cannot be opened or has failed.
 _PORT_ERRORS = (serial.SerialException, OSError, ValueError, termios.error)
+#: How long to listen for stream frames when the echo of the start was lost, s (the stream
+#: sends a frame every 10 ms).
+STREAM_CONFIRM_S = 0.06
 
 
 class Ft300Sensor(ForceTorqueSensor):
@@ -187,16 +190,7 @@ class Ft300Sensor(ForceTorqueSensor):
         try:
             self._stop_running_stream(ser)
             self._identify(ser)
-            self._transact(
-                ser,
-                codec.start_stream_request(self.slave),
-                codec.FC_WRITE_MULTIPLE,
-                1,
-                lambda f: codec.parse_write_reply(
-                    f, codec.REGISTERS["output_mode"].address, 1, self.slave
-                ),
-                "start of the stream (write 0x0200 to register 410)",
-            )
+            self._start_stream(ser)
             self._start_reader(ser)
             if self.first_frame_timeout_s > 0.0 and not self._first.wait(
                 self.first_frame_timeout_s
@@ -296,6 +290,65 @@ class Ft300Sensor(ForceTorqueSensor):
                 f"is for {cal.serial}",
             )
         self._cal = cal or codec.nominal_calibration(self.serial_number)
+
+    def _start_stream(self, ser: Any) -> None:
+        """Write 0x0200 to register 410 and make sure the stream runs.
+
+        The echo confirms the start; so do valid stream frames when the echo was lost or
+        garbled (a late or corrupted reply).  A blind retry would fail whenever the first write
+        was taken: a streaming sensor ignores Modbus, so every retry would read stream bytes as
+        a bad echo.
+
+        Raises:
+            DeviceFaultError: the sensor refused the write (a Modbus exception).
+            CommunicationError: neither an echo nor a stream after every attempt.
+        """
+        address = codec.REGISTERS["output_mode"].address
+        what = f"start of the stream (write 0x0200 to register {address})"
+        request = codec.start_stream_request(self.slave)
+        last = "no reply"
+        attempts = self.retries + 1
+        for _ in range(attempts):
+            try:
+                ser.reset_input_buffer()
+                ser.write(request)
+                ser.flush()
+                reply = self._read_reply(ser, codec.FC_WRITE_MULTIPLE, 1)
+                if reply:
+                    try:
+                        codec.parse_write_reply(reply, address, 1, self.slave)
+                        return
+                    except codec.ModbusExceptionError as exc:
+                        raise DeviceFaultError(self.name, f"{what} on {self.port}: {exc}") from exc
+                    except codec.Ft300ProtocolError as exc:
+                        last = str(exc)
+                else:
+                    last = f"no reply within {self.reply_timeout_s * 1e3:.0f} ms"
+                if self._stream_seen(ser, reply):
+                    return
+            except _PORT_ERRORS as exc:
+                raise self._port_failed(exc) from exc
+        raise CommunicationError(
+            self.name,
+            f"{what}: no echo and no stream from slave {self.slave} on {self.port} after "
+            f"{attempts} attempts at {self.baud} Bd (last: {last}); check the baud rate (the "
+            "FT 300 talks at 19200 Bd), the wiring and the power",
+        )
+
+    def _stream_seen(self, ser: Any, head: bytes) -> bool:
+        """Whether a valid stream frame arrives (in ``head`` or within a few frame periods)."""
+        parser = codec.StreamParser()
+        if parser.feed(head):
+            return True
+        deadline = time.monotonic() + STREAM_CONFIRM_S
+        while (left := deadline - time.monotonic()) > 0.0:
+            ser.timeout = left
+            chunk = ser.read(max(1, ser.in_waiting))
+            if chunk and parser.feed(chunk):
+                ser.timeout = self.reply_timeout_s
+                return True
+        ser.timeout = self.reply_timeout_s
+        return False
 
     def _read_registers(self, ser: Any, address: int, count: int, what: str) -> list[int]:
         return self._transact(

@@ -29,8 +29,9 @@ steps or changes the world while the emulator runs must hold ``emulator.lock`` t
 Fault injection: ``crc_error_rate`` (each frame sent, stream or Modbus, gets a wrong CRC with
 that probability; needs a seeded ``rng``), ``stream_stops_after_s`` / :meth:`inject_stream_stop`
 (the stream goes silent while the sensor stays in stream mode, until a stop sequence and a new
-start), :meth:`disconnect` (the bus is gone), ``streaming_at_start`` (a sensor that streams
-from power-up), and a host at the wrong baud rate (read from the pty's line settings: bytes
+start), ``lose_start_echo`` (the echo of the write that starts the stream is lost on the
+wire: the stream starts all the same), :meth:`disconnect` (the bus is gone),
+``streaming_at_start`` (a sensor that streams from power-up), and a host at the wrong baud rate (read from the pty's line settings: bytes
 either way are garbled, as a UART at the wrong speed sees them).
 """
 
@@ -158,6 +159,8 @@ class Ft300Emulator:
         rng: seeded generator for the fault injection.
         stream_stops_after_s: the stream goes silent this long (wall time) after it first
             started; ``None``: never.
+        lose_start_echo: the echo of the next write that starts the stream is not sent (as if
+            lost on the wire); the stream starts as usual.  Cleared once used.
 
     Raises:
         ValueError: a bad rate, a rate without ``rng``, or identity fields out of range.
@@ -179,6 +182,7 @@ class Ft300Emulator:
         crc_error_rate: float = 0.0,
         rng: np.random.Generator | None = None,
         stream_stops_after_s: float | None = None,
+        lose_start_echo: bool = False,
     ) -> None:
         if not (math.isfinite(crc_error_rate) and 0.0 <= crc_error_rate <= 1.0):
             raise ValueError(f"crc_error_rate must be in [0, 1], got {crc_error_rate}")
@@ -196,6 +200,7 @@ class Ft300Emulator:
             raise ValueError("offsets must be two 3-vectors")
         self.crc_error_rate = crc_error_rate
         self.stream_stops_after_s = stream_stops_after_s
+        self.lose_start_echo = lose_start_echo
         self._rng = rng
         #: Hold it while stepping or changing :attr:`world` (the emulator reads it under it).
         self.lock = threading.Lock()
@@ -431,7 +436,10 @@ class Ft300Emulator:
         else:
             reply = build_exception(slave, function, 1)
         time.sleep(self._wire_s(len(frame) + len(reply)))
-        self._send(reply)
+        if start and self.lose_start_echo:
+            self.lose_start_echo = False  # once: the echo is lost on the wire
+        else:
+            self._send(reply)
         self.requests_served += 1
         if start:
             self._streaming = True
