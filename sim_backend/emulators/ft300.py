@@ -31,8 +31,9 @@ that probability; needs a seeded ``rng``), ``stream_stops_after_s`` / :meth:`inj
 (the stream goes silent while the sensor stays in stream mode, until a stop sequence and a new
 start), ``lose_start_echo`` (the echo of the write that starts the stream is lost on the
 wire: the stream starts all the same), :meth:`disconnect` (the bus is gone),
-``streaming_at_start`` (a sensor that streams from power-up), and a host at the wrong baud rate (read from the pty's line settings: bytes
-either way are garbled, as a UART at the wrong speed sees them).
+``streaming_at_start`` (a sensor that streams from power-up), and a host at the wrong baud
+rate (read from the pty's line settings: bytes either way are garbled, as a UART at the wrong
+speed sees them).
 """
 
 from __future__ import annotations
