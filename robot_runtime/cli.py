@@ -588,12 +588,24 @@ def _cmd_scan(args: argparse.Namespace) -> int:
 
 
 def _hardware_from(args: argparse.Namespace) -> HardwareConfig:
-    """The hardware config, with the ports of a running emulator if ``--emulated`` is given."""
+    """The hardware config: with the ports given by ``--servo-port``, ``--can-channel``,
+    ``--can-interface`` and ``--ft-port`` where the command has them, and those of a running
+    emulator if ``--emulated`` is given (it wins)."""
     import json
 
     from robot_runtime.hardware import load_hardware
 
     hw = load_hardware(args.hardware)
+    hw = hw.with_ports(
+        servo_port=getattr(args, "servo_port", None),
+        can_channel=getattr(args, "can_channel", None),
+        ft_port=getattr(args, "ft_port", None),
+    )
+    from dataclasses import replace
+
+    interface = getattr(args, "can_interface", None)
+    if interface is not None:
+        hw = replace(hw, servo_bus=replace(hw.servo_bus, interface=interface))
     if args.emulated is None:
         return hw
     try:
@@ -604,8 +616,6 @@ def _hardware_from(args: argparse.Namespace) -> HardwareConfig:
         raise ConfigError(
             str(args.emulated), "", None, f"not the JSON line of `robot-runtime emulate`: {exc}"
         ) from exc
-    from dataclasses import replace
-
     if bus.get("kind") == "mitcan":
         hw = hw.with_ports(can_channel=bus["channel"], ft_port=ft)
         return replace(hw, servo_bus=replace(hw.servo_bus, interface=bus["interface"]))

@@ -27,6 +27,7 @@ from robot_runtime import bringup
 from robot_runtime.argtypes import duration as positive_duration
 from robot_runtime.body import Body, BodyEvent, Observation
 from robot_runtime.errors import ConfigError
+from robot_runtime.hardware import CAN_INTERFACES
 from robot_runtime.loop import FT_TIMEOUT_S, TruthSample, trace_columns
 from robot_runtime.safety import SafetyStage
 
@@ -53,6 +54,24 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         metavar="FILE",
         help="take the ports from the JSON line `robot-runtime emulate` wrote",
+    )
+    parser.add_argument(
+        "--servo-port",
+        metavar="PORT",
+        help="servo bus serial port or pyserial URL (overrides the hardware config's)",
+    )
+    parser.add_argument(
+        "--can-channel",
+        metavar="CHANNEL",
+        help="CAN channel of the MIT bus (overrides the hardware config's)",
+    )
+    parser.add_argument(
+        "--can-interface",
+        choices=CAN_INTERFACES,
+        help="python-can interface of the MIT bus (overrides the hardware config's)",
+    )
+    parser.add_argument(
+        "--ft-port", metavar="PORT", help="F/T sensor serial port (overrides the hardware config's)"
     )
     parser.add_argument(
         "--yes", action="store_true", help="do not ask the operator to confirm the F/T tare"
