@@ -219,11 +219,18 @@ def test_fuzz_instruction_parser() -> None:
 
 
 @pytest.fixture
-def sdk_port(emulator: DynamixelEmulator) -> Iterator[sdk.PortHandler]:
+def sdk_port(
+    emulator: DynamixelEmulator, monkeypatch: pytest.MonkeyPatch
+) -> Iterator[sdk.PortHandler]:
     """The SDK's port on the emulator.  The SDK polls the port in a busy loop (pyserial
     timeout 0): in one process it holds the interpreter lock, and the emulator thread gets it
     only at a forced switch (every 5 ms by default); a few of those on a loaded machine pass
-    the SDK's 34 ms reply timeout.  A shorter switch interval, for these tests only."""
+    the SDK's 34 ms reply timeout.  A shorter switch interval, for these tests only; and a
+    patient SDK (its reply timeout is twice its assumed USB latency timer, here 150 ms, not
+    16): a 100-300 ms stall of this shared machine is not what these tests are about."""
+    import dynamixel_sdk.port_handler
+
+    monkeypatch.setattr(dynamixel_sdk.port_handler, "LATENCY_TIMER", 150)
     interval = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)
     port = sdk.PortHandler(emulator.port)
