@@ -138,7 +138,7 @@ def _parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="SPEC",
-        help="inject a fault, e.g. overheat:J3@5, crc:1%%, drop:J7@3, ft_stop@8, "
+        help="inject a fault, e.g. heat:J3@5, overheat:J3@5, crc:1%%, drop:J7@3, ft_stop@8, "
         "bus_gone@10 (repeatable; grammar in docs/drivers.md)",
     )
     emu.add_argument("--seed", type=_seed, default=0, help="seed of the random faults")
@@ -185,6 +185,16 @@ def _parser() -> argparse.ArgumentParser:
         metavar="HZ",
         help="the control rate to check against (default 200)",
     )
+
+    from robot_runtime.servo_reboot import add_reboot_arguments
+
+    reb = sub.add_parser(
+        "reboot",
+        help="reboot servos to clear a latched shutdown (overheating, overload)",
+        description="Reboot the named servos (Dynamixel Reboot instruction) to clear a latched "
+        "hardware error, check that it is gone; torque stays off.",
+    )
+    add_reboot_arguments(reb)
 
     cal = sub.add_parser("calibrate", help="calibrate the servos or the F/T sensor, or verify")
     cal.add_argument("what", choices=("servos", "ft", "verify"))
@@ -803,6 +813,7 @@ def _main(argv: Sequence[str] | None) -> int:
             "body": _cmd_body,
             "brain": _lazy("robot_runtime.remote.brain_cli", "cmd_brain"),
             "run": _lazy("robot_runtime.operator_run", "run_operator"),
+            "reboot": _lazy("robot_runtime.servo_reboot", "run_reboot"),
             "dashboard": _lazy("robot_runtime.dashboard.cli", "run_dashboard"),
             "record": _lazy("robot_runtime.recording_cli", "run_record"),
             "replay": _lazy("robot_runtime.recording_cli", "run_replay"),

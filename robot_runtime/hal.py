@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from robot_runtime.errors import HalError, LifecycleError
+from robot_runtime.errors import DeviceFaultError, HalError, LifecycleError
 
 FloatArray = NDArray[np.float64]
 
@@ -107,6 +107,9 @@ class _Device(ABC):
         self.name = name
         self._state = Lifecycle.UNCONFIGURED
         self.fault_reason: str | None = None
+        #: The joint of the last device fault that named one (a latched servo), kept after
+        #: close so the operator can be told which servo to reboot; cleared by recover.
+        self.fault_joint: str | None = None
 
     @property
     def state(self) -> Lifecycle:
@@ -121,6 +124,8 @@ class _Device(ABC):
         """Enter FAULT keeping the reason; returns the exception for ``raise``."""
         self._state = Lifecycle.FAULT
         self.fault_reason = str(exc)
+        if isinstance(exc, DeviceFaultError) and exc.joint is not None:
+            self.fault_joint = exc.joint
         return exc
 
     def configure(self) -> None:
@@ -141,6 +146,7 @@ class _Device(ABC):
         self._require(Lifecycle.FAULT, action="recover")
         self._recover()
         self.fault_reason = None
+        self.fault_joint = None
         self._state = Lifecycle.INACTIVE
 
     def close(self) -> None:

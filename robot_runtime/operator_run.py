@@ -27,8 +27,8 @@ from robot_runtime import bringup
 from robot_runtime.argtypes import duration as positive_duration
 from robot_runtime.body import Body, BodyEvent, Observation
 from robot_runtime.errors import ConfigError
-from robot_runtime.hardware import CAN_INTERFACES
-from robot_runtime.loop import FT_TIMEOUT_S, TruthSample, trace_columns
+from robot_runtime.hardware import CAN_INTERFACES, HardwareConfig
+from robot_runtime.loop import FT_TIMEOUT_S, LoopResult, TruthSample, trace_columns
 from robot_runtime.safety import SafetyStage
 
 FloatArray = NDArray[np.float64]
@@ -224,6 +224,30 @@ def status_printer(
         )
 
     return hook
+
+
+def _after_fault_words(
+    result: LoopResult, latched: str | None, hardware: HardwareConfig
+) -> list[str]:
+    """What the operator must do after the run: reboot a latched servo (``latched``: its
+    joint), or cut the power where torque off could not be confirmed (a servo or the whole
+    bus gone)."""
+    from robot_runtime.servo_reboot import recovery_hint
+
+    lines: list[str] = []
+    if latched is not None:
+        hint = recovery_hint(hardware.servo_bus.kind, hardware.name, [latched])
+        lines.append(f"  {latched} latched its shutdown; to recover: {hint}")
+    unconfirmed = [r for _t, e, r in result.events if e in ("torque_off_failed", "close_failed")]
+    if unconfirmed:
+        lines.append(
+            "  ! torque off could not be confirmed ("
+            + unconfirmed[0]
+            + "): the servos that did not answer may still hold their last goal with torque "
+            "on; switch the servo power off before touching the robot, then check the cable "
+            "or the adapter"
+        )
+    return lines
 
 
 def run_operator(args: argparse.Namespace) -> int:
@@ -422,6 +446,8 @@ def run_operator(args: argparse.Namespace) -> int:
         f"{summary['step_count']} steps"
         + (f"; fault: {summary['fault']}" if summary["fault"] else "")
     )
+    for line in _after_fault_words(result, body.bus.fault_joint, hardware):
+        out(line)
     out(f"  results in {folder}/: " + ", ".join(p.name for p in written))
     sys.stdout.flush()
     return EXIT_OK if status == "ok" else EXIT_FAULT

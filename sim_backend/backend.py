@@ -107,6 +107,11 @@ class SimPlant:
         """Simulated time (s)."""
         return self.world.time_s
 
+    @property
+    def elapsed_s(self) -> float:
+        """Simulated time since the plant was made (s): the clock of the fault schedule."""
+        return self.world.time_s - self._t0
+
     def advance(self, dt: float) -> None:
         """Step the physics through one control period with the operator's push on the bar."""
         world = self.world

@@ -18,7 +18,7 @@ import itertools
 import os
 import threading
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -31,7 +31,7 @@ from sim_backend.emulators.dynamixel import DynamixelEmulator
 from sim_backend.emulators.dynpick import DynPickEmulator
 from sim_backend.emulators.ft300 import Ft300Emulator
 from sim_backend.emulators.mitcan import MitCanEmulator
-from sim_backend.faults import FaultSpec
+from sim_backend.faults import HEAT_RATE_C_PER_S, HEAT_START_C, FaultSpec
 from sim_backend.mjcf import build_model
 from sim_backend.model import ModelIndex
 from sim_backend.operator import OperatorProfile
@@ -63,6 +63,15 @@ class _Pending:
 
 
 @dataclass(slots=True)
+class _Heat:
+    """A servo heating up from ``at_s``: ``start_c`` is taken when it starts."""
+
+    joint: str
+    at_s: float
+    start_c: float = float("nan")
+
+
+@dataclass(slots=True)
 class EmulatedRobot:
     """A running emulated robot (see the module docstring); close it with :meth:`close`."""
 
@@ -75,6 +84,7 @@ class EmulatedRobot:
     ft_emulator: Ft300Emulator | DynPickEmulator
     can_channel: str = ""
     _pending: list[_Pending] = field(default_factory=list)
+    _heating: list[_Heat] = field(default_factory=list)
     _slcan: Any = None
 
     def ports(self) -> dict[str, Any]:
@@ -111,8 +121,6 @@ class EmulatedRobot:
             return self.hardware.with_ports(
                 servo_port=self.servo_emulator.port, ft_port=self.ft_emulator.port
             )
-        from dataclasses import replace
-
         hw = self.hardware.with_ports(can_channel=self.can_channel, ft_port=self.ft_emulator.port)
         return replace(hw, servo_bus=replace(hw.servo_bus, interface="virtual"))
 
@@ -135,11 +143,24 @@ class EmulatedRobot:
         with self.ft_emulator.lock:
             self.servo_emulator.step(n)
 
+    def inject(self, fault: FaultSpec) -> None:
+        """Schedule ``fault`` with its time counted from now (the plant's present simulated
+        time) instead of from the start: e.g. ``at_s=0`` once a run is in control.  The
+        stepping thread applies it, as it does the faults scheduled at the start."""
+        _schedule_faults(self, (fault,), offset_s=self.plant.elapsed_s)
+
     def _run_faults(self, t: float) -> None:
         for p in self._pending:
             if not p.done and t >= p.at_s:
                 p.done = True
                 p.action()
+        servo = self.servo_emulator
+        for h in self._heating:
+            if t < h.at_s:
+                continue
+            if h.start_c != h.start_c:  # NaN: starts now
+                h.start_c = max(HEAT_START_C, servo.temperature_c(h.joint))
+            servo.set_temperature(h.joint, h.start_c + HEAT_RATE_C_PER_S * (t - h.at_s))
 
     def close(self) -> None:
         """Stop every emulator (idempotent)."""
@@ -232,11 +253,17 @@ def start_emulated(
     return robot
 
 
-def _schedule_faults(robot: EmulatedRobot, faults: tuple[FaultSpec, ...]) -> None:
+def _schedule_faults(
+    robot: EmulatedRobot, faults: tuple[FaultSpec, ...], offset_s: float = 0.0
+) -> None:
     servo = robot.servo_emulator
     ids = {j.name: j.servo_id for j in robot.description.joints}
-    for f in faults:
-        if f.kind in ("overheat", "overload"):
+    for spec in faults:
+        f = replace(spec, at_s=spec.at_s + offset_s)
+        if f.kind == "heat":
+            assert f.joint is not None
+            robot._heating.append(_Heat(f.joint, f.at_s))
+        elif f.kind in ("overheat", "overload"):
             assert f.joint is not None
             if isinstance(servo, DynamixelEmulator):
                 servo.schedule_fault(f.joint, f.kind, f.at_s)

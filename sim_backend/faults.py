@@ -3,13 +3,17 @@
 Grammar (one fault per ``--fault``; times in seconds of simulated time from the start)::
 
     SPEC    := KIND [":" TARGET] ["@" TIME]
-    KIND    := "overheat" | "overload" | "drop" | "late" | "missing" | "crc"
+    KIND    := "heat" | "overheat" | "overload" | "drop" | "late" | "missing" | "crc"
              | "ft_stop" | "bus_gone"
-    TARGET  := JOINT            (e.g. J3)            for overheat, overload, drop, late, missing
+    TARGET  := JOINT            (e.g. J3)            for heat, overheat, overload, drop, late,
+                                                     missing
              | RATE "%"         (e.g. 1%)            for crc
     TIME    := a number >= 0    (e.g. 5, 2.5)
 
-Examples: ``overheat:J3@5`` (J3 overheats and latches at 5 s), ``overload:J7@3``, ``drop:J7@3``
+Examples: ``heat:J3@5`` (J3's servo heats up at 10 °C/s from 5 s, starting from 50 °C or
+its temperature then if hotter, as a servo straining under load: the protection's warn, derate
+and stop thresholds come first, the servo's own latch last), ``overheat:J3@5`` (J3 overheats and
+latches at 5 s), ``overload:J7@3``, ``drop:J7@3``
 (J7 stops answering from 3 s: a servo dropping off the bus), ``late:J2@1`` (J2's replies come
 late from 1 s), ``missing:J9`` (J9 never answers), ``crc:1%`` (1 % of replies have a corrupted
 CRC), ``ft_stop@8`` (the F/T sensor stops streaming at 8 s), ``bus_gone@10`` (the servo bus
@@ -24,7 +28,10 @@ from dataclasses import dataclass
 
 from robot_runtime.errors import ConfigError
 
-JOINT_FAULTS = ("overheat", "overload", "drop", "late", "missing")
+JOINT_FAULTS = ("heat", "overheat", "overload", "drop", "late", "missing")
+#: ``heat``: the temperature rise (°C/s) and the temperature it starts from at least (°C).
+HEAT_RATE_C_PER_S = 10.0
+HEAT_START_C = 50.0
 KINDS = (*JOINT_FAULTS, "crc", "ft_stop", "bus_gone")
 _SPEC = re.compile(r"^(?P<kind>[a-z_]+)(?::(?P<target>[^@]+))?(?:@(?P<time>[^@]+))?$")
 

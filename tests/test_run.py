@@ -5,6 +5,7 @@ started in-process (MuJoCo behind byte-exact emulators, stepped in real time by 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -26,7 +27,13 @@ from robot_runtime.control.whole_body import initial_pose
 from robot_runtime.description import RobotDescription, load_description
 from robot_runtime.hardware import load_hardware
 from robot_runtime.model.sagittal import SagittalModel
-from robot_runtime.operator_run import EXIT_OK, EXIT_REFUSED, add_run_arguments, run_operator
+from robot_runtime.operator_run import (
+    EXIT_FAULT,
+    EXIT_OK,
+    EXIT_REFUSED,
+    add_run_arguments,
+    run_operator,
+)
 from sim_backend.emulated import EmulatedOptions, EmulatedRobot, start_emulated, wait_forever
 from sim_backend.emulators.dynamixel import DynamixelEmulator
 from sim_backend.operator import OperatorProfile
@@ -39,6 +46,7 @@ class Emulated:
     robot: EmulatedRobot
     ports: Path
     description: RobotDescription
+    hardware: str = HARDWARE
     stop: threading.Event = field(default_factory=threading.Event)
 
     def joint_of(self, servo_id: int) -> str:
@@ -50,12 +58,20 @@ class Emulated:
         assert isinstance(emu, DynamixelEmulator)
         return emu
 
+    def torque_on(self) -> list[str]:
+        """The joints whose servo or actuator has torque on (a dropped servo is not asked)."""
+        emu = self.robot.servo_emulator
+        if isinstance(emu, DynamixelEmulator):
+            return [self.joint_of(i) for i in emu.servo_ids() if emu.torque_enabled(i)]
+        return [j for j in emu.joint_names if emu.motor_mode(j)]
+
     def any_torque_on(self) -> bool:
-        return any(self.servos.torque_enabled(i) for i in self.servos.servo_ids())
+        return bool(self.torque_on())
 
 
-@pytest.fixture
-def emulated(tmp_path: Path) -> Iterator[Emulated]:
+@contextlib.contextmanager
+def emulated_robot(tmp_path: Path, hardware: str = HARDWARE) -> Iterator[Emulated]:
+    """The emulated robot in its own stepping thread, as `robot-runtime emulate` runs it."""
     description = load_description("small14")
     controller = PaperController(
         SagittalModel.from_description(description), load_params("small14")
@@ -63,7 +79,7 @@ def emulated(tmp_path: Path) -> Iterator[Emulated]:
     hip, q0 = initial_pose(description, controller)
     robot = start_emulated(
         description,
-        load_hardware(HARDWARE),
+        load_hardware(hardware),
         OperatorProfile(),
         0.005,
         hip,
@@ -72,7 +88,7 @@ def emulated(tmp_path: Path) -> Iterator[Emulated]:
     )
     ports = tmp_path / "ports.json"
     ports.write_text(json.dumps(robot.ports()) + "\n")
-    emu = Emulated(robot, ports, description)
+    emu = Emulated(robot, ports, description, hardware)
     stepper = threading.Thread(target=wait_forever, args=(emu.stop, robot, 0.005), daemon=True)
     stepper.start()
     try:
@@ -83,11 +99,17 @@ def emulated(tmp_path: Path) -> Iterator[Emulated]:
         robot.close()
 
 
+@pytest.fixture
+def emulated(tmp_path: Path) -> Iterator[Emulated]:
+    with emulated_robot(tmp_path) as emu:
+        yield emu
+
+
 def _args(emu: Emulated, out: Path, *extra: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
     add_run_arguments(parser)
     return parser.parse_args(
-        ["--hardware", HARDWARE, "--emulated", str(emu.ports), "--out", str(out), *extra]
+        ["--hardware", emu.hardware, "--emulated", str(emu.ports), "--out", str(out), *extra]
     )
 
 
@@ -358,3 +380,194 @@ def test_check_calibration_names_the_joint() -> None:
         )
     )
     assert not bad.ok and "joint J4: present position" in bad.words
+
+
+# ---------------------------------------------------------------------- faults during the run
+
+#: Seconds of control (after the tare) at which a fault is injected.
+FAULT_AT_S = 1.0
+#: Every joint (the expected torque state when the bus is gone).
+ALL = ("*",)
+
+
+@dataclass
+class Ran:
+    rc: int
+    text: str
+    summary: dict[str, Any]
+    trace: dict[str, Any]
+    recording: Any
+
+
+def _run_with(
+    emu: Emulated,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    spec: str | None,
+    duration_s: float = 6.0,
+) -> Ran:
+    """``run --yes --record`` on ``emu``; an operator pushes the bar forward (0.4 N) from 0.2 s
+    of control, and the fault ``spec`` is injected into the emulator at :data:`FAULT_AT_S`
+    (the fault's own ``@TIME`` counts from there)."""
+    from robot_runtime import operator_run
+    from robot_runtime.loop import trace_columns
+    from robot_runtime.recording import read_recording
+    from sim_backend.faults import parse_fault
+
+    fault = parse_fault(spec, emu.description.joint_names) if spec else None
+    i_t = trace_columns(emu.description.joint_names).index("t")
+    real_printer = operator_run.status_printer
+    done: set[str] = set()
+
+    def printer(*args: Any, **kwargs: Any) -> Any:
+        status_line = real_printer(*args, **kwargs)
+
+        def hook(row: np.ndarray) -> None:
+            t = float(row[i_t])
+            plant = emu.robot.plant
+            if "push" not in done and t >= 0.2:
+                done.add("push")
+                plant.operator = OperatorProfile(
+                    kind="steady_push", magnitude_n=0.4, start_s=plant.elapsed_s, ramp_s=0.5
+                )
+            if fault is not None and "fault" not in done and t >= FAULT_AT_S:
+                done.add("fault")
+                emu.robot.inject(fault)
+            status_line(row)
+
+        return hook
+
+    monkeypatch.setattr(operator_run, "status_printer", printer)
+    out = tmp_path / "out"
+    rec_path = tmp_path / "run.rrlog"
+    rc = run_operator(
+        _args(emu, out, "--yes", "--duration", str(duration_s), "--record", str(rec_path))
+    )
+    text = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    with np.load(out / "trace.npz") as z:
+        trace = {k: z[k] for k in z.files}
+    return Ran(rc, text, summary, trace, read_recording(rec_path))
+
+
+def _assert_recording_whole(ran: Ran) -> None:
+    """The recording is complete up to the stop: every tick, and how the run ended."""
+    rec = ran.recording
+    assert rec.tail is None  # closed cleanly, nothing cut
+    ticks = len(ran.trace["t"])
+    assert rec.counts()["telemetry"] == ticks
+    end = [e for e in rec.events() if e.get("event") == "end"]
+    assert len(end) == 1 and end[0]["ticks"] == ticks
+    assert end[0]["fault"] == ran.summary["fault"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("hardware", "spec", "words", "torque_left"),
+    [
+        # a servo heating up mid-push: protection warns, derates, then holds and stops
+        (HARDWARE, "heat:J3", ("protection", "J3 (left knee)", "let it cool"), ()),
+        ("emulated-mitcan", "heat:J3", ("protection", "J3 (left knee)", "let it cool"), ()),
+        # the servo's own latch (no warning first): named, with the command that recovers it
+        (HARDWARE, "overheat:J3", ("J3", "overheating", "robot-runtime reboot"), ()),
+        # a servo dropping off the bus: torque off on every servo still there
+        (HARDWARE, "drop:J7", ("J7", "no reply"), ("J7",)),
+        ("emulated-mitcan", "drop:J7", ("J7", "no reply"), ("J7",)),
+        # the F/T sensor stops: hold, then torque off
+        (HARDWARE, "ft_stop", ("FT 300", "stopped streaming"), ()),
+        ("emulated-mitcan", "ft_stop", ("DynPick", "stopped answering"), ()),
+        # the whole bus disappears: nothing can be commanded any more, the servos hold their
+        # last goal; the words tell the operator to switch the power off
+        (HARDWARE, "bus_gone", ("failed", "power"), ALL),
+        ("emulated-mitcan", "bus_gone", ("no reply from any", "power"), ALL),
+    ],
+)
+def test_a_fault_during_the_run_ends_in_its_safe_state(
+    hardware: str,
+    spec: str,
+    words: tuple[str, ...],
+    torque_left: tuple[str, ...],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # heating takes about 2 s of simulated time to reach the stop threshold, and the physics
+    # may run at half of real time on a loaded machine; the others act at once
+    within_s = 6.0 if spec.startswith("heat") else 1.5
+    with emulated_robot(tmp_path, hardware) as emu:
+        ran = _run_with(emu, tmp_path, monkeypatch, capsys, spec, duration_s=FAULT_AT_S + 8.0)
+        torque = emu.torque_on()
+    assert ran.rc == EXIT_FAULT, ran.text
+    fault = ran.summary["fault"]
+    assert ran.summary["status"] != "ok" and fault, ran.summary
+    final = [line for line in ran.text.splitlines() if line.startswith("✗ run:")]
+    assert len(final) == 1, ran.text
+    for w in words:
+        assert w in ran.text, (w, ran.text)
+    # stopped by the fault, after it, not at the end of the run
+    t = ran.trace["t"]
+    assert FAULT_AT_S - 0.05 <= t[-1] < FAULT_AT_S + within_s, t[-1]
+    expected = list(emu.description.joint_names) if torque_left == ALL else list(torque_left)
+    assert torque == expected, torque  # the safe state
+    events = [e["event"] for e in ran.summary["events"]]
+    assert any(e in events for e in ("estop", "torque_off", "torque_off_failed")), events
+    _assert_recording_whole(ran)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hardware", [HARDWARE, "emulated-mitcan"])
+def test_one_percent_corrupted_packets_through_the_run_are_survived(
+    hardware: str,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with emulated_robot(tmp_path, hardware) as emu:
+        ran = _run_with(emu, tmp_path, monkeypatch, capsys, "crc:1%", duration_s=4.0)
+        torque = emu.torque_on()
+    assert ran.rc == EXIT_OK, ran.text
+    assert ran.summary["status"] == "ok" and ran.summary["fault"] is None
+    assert len(ran.trace["t"]) == round(4.0 / 0.005)
+    assert torque == []
+    _assert_recording_whole(ran)
+
+
+@pytest.mark.slow
+def test_reboot_clears_a_latched_servo_once_it_has_cooled(
+    emulated: Emulated, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from robot_runtime.cli import main
+
+    argv = ["reboot", "--hardware", HARDWARE, "--emulated", str(emulated.ports), "--joint", "J3"]
+    # nothing latched: the reboot is harmless and says so
+    assert main(argv) == 0
+    assert "✓ reboot J3" in capsys.readouterr().out
+    servos = emulated.servos
+    servos.schedule_fault("J3", "overheat", 0.0)
+    wait_until = threading.Event()
+    for _ in range(100):  # the stepping thread latches it at its next step
+        if servos.register(3, "hardware_error_status"):
+            break
+        wait_until.wait(0.02)
+    assert servos.register(3, "hardware_error_status") & 0x04
+    # still hot: the latch comes back at once, and the words say what to do
+    assert main(argv) == 1
+    text = capsys.readouterr().out
+    assert "latched overheating again right after its reboot" in text
+    assert "let it cool" in text
+    servos.set_temperature("J3", 40.0)
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "✓ reboot J3" in text and "every servo clear of errors, torque off" in text
+    assert servos.register(3, "hardware_error_status") == 0
+    assert not emulated.any_torque_on()
+
+
+def test_reboot_input_errors_and_the_mit_bus(capsys: pytest.CaptureFixture[str]) -> None:
+    from robot_runtime.cli import main
+
+    assert main(["reboot", "--hardware", HARDWARE, "--joint", "J99"]) == 2
+    assert "unknown joint" in capsys.readouterr().err
+    assert main(["reboot", "--hardware", "emulated-mitcan", "--all"]) == 1
+    assert "power cycle" in capsys.readouterr().out

@@ -820,8 +820,8 @@ class DynamixelBus(ServoBus):
         first = self._joints[self._index[ids[0]]].name
         return DeviceFaultError(
             self.name,
-            f"{what}: {'; '.join(parts)}; torque is off until a reboot "
-            f"(reboot({first!r}), then recover())",
+            f"{what}: {'; '.join(parts)}; torque is off until the servo is rebooted "
+            f"(a power cycle, or the Reboot instruction: `robot-runtime reboot --joint {first}`)",
             joint=first,
         )
 

@@ -914,6 +914,16 @@ class DynamixelEmulator:
         with self.lock:
             self._faults.scheduled.append(_Schedule(joint, kind, at_s))
 
+    def temperature_c(self, joint: str) -> float:
+        """The joint's modelled servo temperature (°C).
+
+        Raises:
+            ValueError: an unknown joint.
+        """
+        with self.lock:
+            bus = self._by_joint(joint).bus
+            return float(bus.temperatures_c[bus.index(joint)])
+
     def set_temperature(self, joint: str, temperature_c: float) -> None:
         """Set a joint's modelled servo temperature (°C), e.g. to cool it before a reboot."""
         with self.lock:

@@ -472,6 +472,12 @@ class MitCanEmulator:
         with self.lock:
             return float(self._get(joint).servo.temperatures_c[0])
 
+    def set_temperature(self, joint: str, temperature_c: float) -> None:
+        """Set the joint's modelled temperature (°C); the actuator latches over-temperature
+        at its next frame if this is at or above its threshold."""
+        with self.lock:
+            self._get(joint).servo.set_temperature(joint, temperature_c)
+
     # ------------------------------------------------------------------ faults
 
     def set_fault_rates(
