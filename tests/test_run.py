@@ -169,29 +169,41 @@ def test_run_brings_up_runs_and_writes_summary(
 
 @pytest.mark.slow
 def test_ctrl_c_holds_then_turns_torque_off(
-    emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    emulated: Emulated,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     out = tmp_path / "out"
     rc_box: list[int] = []
-    started = threading.Event()
+    from robot_runtime import operator_run
+    from robot_runtime.loop import trace_columns
 
-    def interrupt_when_running() -> None:
-        while not started.is_set():
-            if out.exists() and emulated.any_torque_on():
-                started.set()
-            else:
-                threading.Event().wait(0.05)
-        threading.Event().wait(5.0)  # past the soft start, into control
-        os.kill(os.getpid(), signal.SIGINT)
+    i_t = trace_columns(emulated.description.joint_names).index("t")
+    real_printer = operator_run.status_printer
+    sent: list[float] = []
 
-    threading.Thread(target=interrupt_when_running, daemon=True).start()
+    def printer(*args: Any, **kwargs: Any) -> Any:
+        status_line = real_printer(*args, **kwargs)
+
+        def hook(row: np.ndarray) -> None:
+            if not sent and row[i_t] >= 1.5:  # 1.5 s into control: the operator's Ctrl-C
+                sent.append(float(row[i_t]))
+                os.kill(os.getpid(), signal.SIGINT)
+            status_line(row)
+
+        return hook
+
+    monkeypatch.setattr(operator_run, "status_printer", printer)
     rc_box.append(run_operator(_args(emulated, out, "--yes")))
     text = capsys.readouterr().out
     assert rc_box == [EXIT_OK], text
     assert "stopped by the operator" in text
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ok"
-    assert 1.0 < summary["duration_s"] < 60.0
+    with np.load(out / "trace.npz") as z:
+        t_end = float(z["t"][-1])
+    assert sent and sent[0] <= t_end < sent[0] + 1.0  # stopped at the Ctrl-C
     events = [e["event"] for e in summary["events"]]
     assert "hold" in events and "torque_off" in events
     assert events.index("hold") < events.index("torque_off")

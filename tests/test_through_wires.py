@@ -27,7 +27,6 @@ from sim_backend.faults import parse_fault
 from sim_backend.operator import OperatorProfile
 
 DT = 0.005
-PUSH = OperatorProfile(kind="steady_push", magnitude_n=0.4, start_s=0.5, ramp_s=0.5)
 
 
 def patient(hardware: str) -> HardwareConfig:
@@ -48,30 +47,50 @@ def params() -> ControllerParams:
     return load_params("small14")
 
 
+def _scenario_operator(name: str, params: ControllerParams) -> tuple[OperatorProfile, float]:
+    """A scenario's operator profile and duration (s), as ``robot-runtime sim`` reads them."""
+    from robot_runtime.config import Table
+    from robot_runtime.scenario import load_scenario
+    from sim_backend.operator import parse_operator
+
+    sc = load_scenario(name)
+    table = sc.operator or Table({}, sc.source, "operator")
+    operator = parse_operator(table, seed=sc.seed, envelope_n=params.push_envelope_n)
+    return operator, sc.duration_s
+
+
 @pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["push_forward", "push_then_pull"])
 @pytest.mark.parametrize("hardware", ["emulated-dynamixel", "emulated-mitcan"])
-def test_push_through_the_wires_steps_like_the_direct_sim(
-    hardware: str, small14: RobotDescription, params: ControllerParams
+def test_scenario_through_the_wires_steps_like_the_direct_sim(
+    scenario: str, hardware: str, small14: RobotDescription, params: ControllerParams
 ) -> None:
-    duration = 9.0
-    direct = session.run_sim_session(small14, params, PUSH, duration, DT)
+    import numpy as np
+
+    operator, duration = _scenario_operator(scenario, params)
+    direct = session.run_sim_session(small14, params, operator, duration, DT)
     wired = session.run_emulated_session(
-        small14, params, patient(hardware), PUSH, duration, DT, ft_timeout_s=1.0
+        small14, params, patient(hardware), operator, duration, DT, ft_timeout_s=1.0
     )
     assert direct.fault is None and direct.fell is None
     assert wired.fault is None, wired.fault
     assert wired.fell is None, wired.fell
     assert len(wired.trace) == round(duration / DT)
     assert len(direct.steps) >= 3
-    assert abs(len(wired.steps) - len(direct.steps)) <= 1
-    assert all(s.direction > 0 for s in wired.steps)
+    assert abs(len(wired.steps) - len(direct.steps)) <= 1, (len(wired.steps), len(direct.steps))
+    directions = [s.direction > 0 for s in wired.steps]
+    if scenario == "push_forward":
+        assert all(directions)
+    else:  # forward while pushed, then backward once pulled: never mixed
+        assert directions[0] and not directions[-1], directions
+        first_back = directions.index(False)
+        assert all(directions[:first_back]) and not any(directions[first_back:]), directions
+        assert [s.direction > 0 for s in direct.steps].count(False) >= 1
     s = session.summarise_session(wired, params, small14.name, "wired", DT)
     assert s["cop_inside_fraction"]["double_support"] >= 0.99
     # the bar force the real F/T driver reports follows the operator's push
-    import numpy as np
-
     fx, push = wired.column("f_x"), wired.column("push_x")
-    plateau = push > 0.39
+    plateau = np.abs(push) > 0.39
     assert np.median(np.abs(fx[plateau] - push[plateau])) < 0.05
 
 
