@@ -100,7 +100,7 @@ def test_brain_killed_mid_push_body_holds_then_torque_off_recording_whole(
         assert "torque_off" in str(relaxed["reason"])
         time.sleep(0.5)  # the recorder sees the relaxed robot
         os.kill(recorder.pid, signal.SIGTERM)
-        printed, err = recorder.communicate(timeout=20)
+        _out, err = recorder.communicate(timeout=20)
         assert recorder.returncode == 0, err
         assert body.stop() == 0  # the body served on, and stops cleanly
     finally:
