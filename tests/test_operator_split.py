@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -40,7 +41,7 @@ def _stop(p: subprocess.Popen[str] | None) -> None:
         p.wait(10)
 
 
-def _first(log: Path, names: tuple[str, ...], after: float) -> dict[str, object] | None:
+def _first(log: Path, names: tuple[str, ...], after: float) -> dict[str, Any] | None:
     for rec in read_events(log):
         if rec["event"] in names and float(rec["wall_time"]) >= after:
             return rec
