@@ -440,6 +440,47 @@ def test_services_status_tare_estop(running: Running) -> None:
 
 # Not a watchdog test: a generous timeout keeps a stall of this process's threads (node, fake
 # brain and test share one interpreter lock) from holding the robot mid-test.
+@pytest.mark.parametrize("running", [{"relax_action": "relax"}], indirect=True)
+def test_protection_stop_holds_then_torque_off_and_waits_for_the_joint_to_cool(
+    running: Running,
+) -> None:
+    r = running
+    bus = r.node.body.bus
+    i = r.node.description.joint_names.index("J3")
+    q0 = latest(r).position_rad.copy()
+    with FakeBrain(r.endpoint, r.keys, q0) as brain:
+        enable_active(r, brain)
+        bus.set_temperature("J3", 60.0)  # past warn (57)
+        wait_for(lambda: "protection_warn" in r.node.events.names(), 2.0, "warn")
+        assert r.node.body.safety.speed_scale[i] == 1.0
+        bus.set_temperature("J3", 66.0)  # past derate (63), below stop (69)
+        wait_for(lambda: "protection_derate" in r.node.events.names(), 2.0, "derate")
+        assert r.node.wd.mode == "active"  # derating only slows J3
+        assert 0.0 < r.node.body.safety.speed_scale[i] < 1.0
+        assert np.all(np.delete(r.node.body.safety.speed_scale, i) == 1.0)
+        bus.set_temperature("J3", 70.0)  # the stop threshold, before the servo's own 72 °C
+        wait_for(lambda: "relaxed" in r.node.events.names(), 3.0, "relaxed")
+        names = r.node.events.names()
+        assert names.index("protection_warn") < names.index("protection_derate")
+        assert names.index("protection_stop") < names.index("protection_hold")
+        assert names.index("protection_hold") < names.index("relaxed")
+        assert "J3 (left knee)" in r.event("protection_hold")["reason"]
+        # torque off, although this body's relax action is "relax": the servo must cool
+        wait_for(lambda: bus.state.value == "inactive", 2.0, "torque off")
+        ok, words = r.call("enable")
+        assert not ok and "still hot" in words and "J3 (left knee)" in words, words
+        assert r.node.wd.mode == "relaxed" and bus.state.value == "inactive"
+        status = json.loads(r.call("status")[1])
+        assert "J3" in status["protection_stop"]
+        bus.set_temperature("J3", 40.0)
+        time.sleep(0.05)  # a cycle reads the cooled servo
+        ok, words = r.call("enable")
+        assert ok, words
+        wait_for(lambda: r.node.wd.mode == "active", 3.0, "active again")
+        assert r.node.body.safety.speed_scale[i] == 1.0
+        assert json.loads(r.call("status")[1])["protection_stop"] is None
+
+
 @pytest.mark.parametrize("running", [{"cmd_timeout_ms": 1000.0}], indirect=True)
 def test_bus_fault_torque_off_keeps_serving_then_recovers(running: Running) -> None:
     r = running

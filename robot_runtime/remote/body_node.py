@@ -40,8 +40,9 @@ from numpy.typing import NDArray
 
 from robot_runtime.body import Body
 from robot_runtime.errors import ConfigError, HalError, MessageError
-from robot_runtime.hal import Lifecycle
+from robot_runtime.hal import JointStates, Lifecycle
 from robot_runtime.loop import FT_TIMEOUT_S, Plant, TruthSample
+from robot_runtime.protection import Protection
 from robot_runtime.remote.events import EventLog
 from robot_runtime.remote.watchdog import (
     ACTIVE,
@@ -187,6 +188,9 @@ class BodyNode:
         self.description = description
         self.body = body
         self.plant = plant
+        #: Thermal and overload protection of the servos, on every read (docs/protection.md).
+        self.protection = Protection.from_description(description)
+        self._protection_stop: str | None = None
         self.keys = keys
         self.settings = settings
         self.dt = cycle_dt_s
@@ -378,6 +382,40 @@ class BodyNode:
         st.effort_nm[:] = js.effort_nm
         st.temperature_c[:] = js.temperature_c
         st.error_flags[:] = js.error_flags
+        self._protect(now, t, js)
+
+    def _protect(self, now: float, t: float, js: JointStates) -> None:
+        """Protection on this cycle's readings: its events into the log, its speed scale into
+        the safety stage; a stop holds the robot, then turns torque off (whatever the relax
+        action), and no enable is taken until the joint has cooled."""
+        ps = self.protection.update(t, js)
+        for ev in ps.events:
+            self._record(ev.event, ev.message)
+        self.body.safety.set_speed_scale(ps.speed_scale)
+        if ps.stop and self._protection_stop is None:
+            self._protection_stop = ps.stop_reason or "protection stop"
+            self.wd.device_hold(now, "protection_hold", f"protection: {self._protection_stop}")
+
+    def _still_hot(self) -> str | None:
+        """Why an enable must wait after a protection stop (None: cooled, protection reset)."""
+        if self._protection_stop is None:
+            return None
+        temps = self.state.temperature_c
+        hot = [
+            f"{self.protection.name(i)} at {temps[i]:.1f} °C (enable below "
+            f"{lim.temp_warn_c - lim.temp_hysteresis_c:.0f} °C)"
+            for i, lim in enumerate(self.protection.limits)
+            if math.isfinite(temps[i]) and temps[i] >= lim.temp_warn_c - lim.temp_hysteresis_c
+        ]
+        if hot:
+            return (
+                f"refused: protection stop ({self._protection_stop}); still hot: "
+                + ", ".join(hot)
+                + "; let it cool"
+            )
+        self.protection.reset()
+        self._protection_stop = None
+        return None
 
     def _check_wrench_fresh(self, now: float, t: float, stamp: float) -> None:
         if stamp != self._wrench_stamp or not math.isfinite(self._wrench_fresh_t):
@@ -453,7 +491,9 @@ class BodyNode:
             if tr.mode == HOLD:
                 body.hold(t, tr.reason)
                 self._hold[:] = body.safety.last_sent
-            elif tr.mode == RELAXED and self.config.relax_action == "torque_off":
+            elif tr.mode == RELAXED and (
+                self.config.relax_action == "torque_off" or self._protection_stop is not None
+            ):
                 body.disable(t, tr.reason)
             elif tr.mode == INACTIVE:
                 if body.bus.state is Lifecycle.ACTIVE:
@@ -490,7 +530,7 @@ class BodyNode:
             target[:] = self._goal
         elif mode == HOLD:
             target[:] = self._hold
-        elif mode == RELAXED and self.config.relax_action == "relax":
+        elif mode == RELAXED and self.config.relax_action == "relax" and not self._protection_stop:
             pos = self.state.position_rad
             if not np.all(np.isfinite(pos)):
                 sent_out[:] = self._nan
@@ -563,6 +603,9 @@ class BodyNode:
         ok, why = wd.can_enable()
         if not ok:
             return False, why
+        hot = self._still_hot()
+        if hot is not None:
+            return False, hot
         if wd.mode in DRIVEN:
             return True, f"already enabled ({wd.mode})"
         body = self.body
@@ -644,6 +687,8 @@ class BodyNode:
             "brain_present": self.wd.brain_present,
             "estop_reason": self.wd.estop_reason,
             "fault_reason": self.wd.fault_reason,
+            "protection_stop": self._protection_stop,
+            "speed_scale": [float(v) for v in self.body.safety.speed_scale],
             "t": self.body_time(),
             "rate_hz": 1.0 / self.dt,
             "watchdog": {

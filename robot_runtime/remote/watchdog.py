@@ -257,10 +257,16 @@ class Watchdog:
 
     def sensor_fault(self, now: float, reason: str) -> None:
         """An F/T sensor fault: a driven body holds (the servos are fine)."""
+        self.device_hold(now, "sensor_fault", reason)
+
+    def device_hold(self, now: float, event: str, reason: str) -> None:
+        """A stop the body decides itself (an F/T fault, a protection stop): a driven body
+        holds, and relaxes after ``relax_after_ms`` as after a lost brain; otherwise only
+        the event is logged."""
         if self.mode in DRIVEN:
-            self._hold(now, "sensor_fault", reason)
+            self._hold(now, event, reason)
         else:
-            self._event("sensor_fault", f"{reason} ({self.mode})", now)
+            self._event(event, f"{reason} ({self.mode})", now)
 
     # ---------------------------------------------------------------------------- time
 
