@@ -444,8 +444,11 @@ def test_services_status_tare_estop(running: Running) -> None:
 def test_protection_stop_holds_then_torque_off_and_waits_for_the_joint_to_cool(
     running: Running,
 ) -> None:
+    from sim_backend.devices import SimServoBus
+
     r = running
     bus = r.node.body.bus
+    assert isinstance(bus, SimServoBus)
     i = r.node.description.joint_names.index("J3")
     q0 = latest(r).position_rad.copy()
     with FakeBrain(r.endpoint, r.keys, q0) as brain:
