@@ -35,7 +35,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import signal
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -82,8 +84,10 @@ def dynamixel_cycle(
     warmup: int = 100,
     fast_read: bool = False,
     pacing: bool = True,
+    separate_process: bool = False,
 ) -> dict[str, float]:
-    """Measure ``cycles`` full 14-servo bus cycles at ``baud`` against the emulator.
+    """Measure ``cycles`` full 14-servo bus cycles at ``baud`` against the emulator, served
+    from a thread of this process or (``separate_process``) from a child process.
 
     Returns a dict of: ``baud``, ``servos``, ``cycles``, ``limit_ms`` (wire-time limit of one
     cycle), ``cycle_ms`` (median measured), ``cycle_mean_ms``, ``cycle_p90_ms``, ``rate_hz``
@@ -93,10 +97,18 @@ def dynamixel_cycle(
     emulator cost in software (and ``ratio`` is meaningless).
     """
     description = load_description(ROBOT)
-    world = SimWorld(build_model(description), keyframe="home")
-    emulator = DynamixelEmulator(world, description, baud=baud, return_delay_time=0, pacing=pacing)
-    emulator.start()
-    bus = DynamixelBus(emulator.port, description, baud=baud, poll_budget=0.0, fast_read=fast_read)
+    emulator: DynamixelEmulator | None = None
+    child: subprocess.Popen[str] | None = None
+    if separate_process:
+        child, port = _start_child(baud, pacing)
+    else:
+        world = SimWorld(build_model(description), keyframe="home")
+        emulator = DynamixelEmulator(
+            world, description, baud=baud, return_delay_time=0, pacing=pacing
+        )
+        emulator.start()
+        port = emulator.port
+    bus = DynamixelBus(port, description, baud=baud, poll_budget=0.0, fast_read=fast_read)
     try:
         bus.configure()
         bus.activate()
@@ -143,7 +155,54 @@ def dynamixel_cycle(
         }
     finally:
         bus.close()
+        if emulator is not None:
+            emulator.close()
+        if child is not None:
+            _stop_child(child)
+
+
+def _start_child(baud: int, pacing: bool) -> tuple[subprocess.Popen[str], str]:
+    """The emulator in a child process (:func:`serve`); returns it and its pty path."""
+    argv = [sys.executable, os.path.abspath(__file__), "--serve", str(baud)]
+    if not pacing:
+        argv.append("--no-pacing")
+    child = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert child.stdout is not None
+    line = child.stdout.readline().strip()
+    if not line.startswith("/"):
+        _stop_child(child)
+        raise RuntimeError(f"the emulator process did not start (it said {line!r})")
+    return child, line
+
+
+def _stop_child(child: subprocess.Popen[str]) -> None:
+    if child.stdin is not None:
+        with contextlib.suppress(OSError):
+            child.stdin.close()  # EOF: it closes its emulator and exits
+    try:
+        child.wait(10)
+    except subprocess.TimeoutExpired:
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(5)
+
+
+def serve(baud: int, pacing: bool) -> int:
+    """The child's side: serve the 14 emulated servos on a pty until stdin closes, on a CPU of
+    its own where there are two (the parent pins itself to another)."""
+    if hasattr(os, "sched_setaffinity"):
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) > 1:
+            os.sched_setaffinity(0, {cpus[0]})
+    description = load_description(ROBOT)
+    world = SimWorld(build_model(description), keyframe="home")
+    emulator = DynamixelEmulator(world, description, baud=baud, return_delay_time=0, pacing=pacing)
+    emulator.start()
+    try:
+        print(emulator.port, flush=True)
+        sys.stdin.read()
+    finally:
         emulator.close()
+    return 0
 
 
 def best_of(repeat: int, baud: int, **kwargs: object) -> dict[str, float]:
@@ -173,7 +232,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU")
     parser.add_argument("--repeat", type=int, default=3, help="best of this many runs")
     parser.add_argument("--no-can", action="store_true", help="skip the MIT CAN half")
+    parser.add_argument("--serve", type=int, metavar="BAUD", help=argparse.SUPPRESS)
+    parser.add_argument("--no-pacing", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.serve is not None:
+        return serve(args.serve, not args.no_pacing)
     print(
         f"README 5 cross-check: 14 x 4-byte sync read + sync write at 1 Mbaud = "
         f"{readme_limit_s(1_000_000) * 1e3:.2f} ms (README: 3.22 ms)"
@@ -184,14 +247,24 @@ def main(argv: list[str] | None = None) -> int:
     )
     with pinned(not args.no_pin) as cpu:
         print("pinned to CPU", cpu if cpu is not None else "(none)")
-        for baud in (1_000_000, 4_000_000):
-            for fast in (False, True) if args.fast_read else (False,):
-                paced = best_of(args.repeat, baud, cycles=args.cycles, fast_read=fast)
-                software = best_of(
-                    args.repeat, baud, cycles=args.cycles, fast_read=fast, pacing=False
-                )
-                name = "dynamixel fast read" if fast else "dynamixel sync read"
-                print(_line(name, paced, software))
+        for separate in (True, False):
+            print(
+                "emulator in its own process (on the other CPU), as the servos are their own "
+                "hardware:"
+                if separate
+                else "emulator in a thread of this process (one interpreter lock for both):"
+            )
+            for baud in (1_000_000, 4_000_000):
+                for fast in (False, True) if args.fast_read else (False,):
+                    kw: dict[str, object] = {
+                        "cycles": args.cycles,
+                        "fast_read": fast,
+                        "separate_process": separate,
+                    }
+                    paced = best_of(args.repeat, baud, **kw)
+                    software = best_of(args.repeat, baud, pacing=False, **kw)
+                    name = "dynamixel fast read" if fast else "dynamixel sync read"
+                    print(_line(name, paced, software))
     if not args.no_can:
         # the CAN half lives beside this file (bench/bus_cycle_can.py)
         sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))

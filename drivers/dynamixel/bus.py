@@ -959,7 +959,10 @@ class DynamixelBus(ServoBus):
         stream.max_length = expect
         self.stats.transactions += 1
         try:
-            port.reset_input_buffer()
+            # stale bytes (a late reply of an earlier transaction) go; asking first costs a
+            # FIONREAD, the flush itself a tcflush that is ten times dearer
+            if port.in_waiting:
+                port.reset_input_buffer()
             self._port_write(port, packet)
             deadline = (
                 time.perf_counter()
@@ -1079,7 +1082,10 @@ class DynamixelBus(ServoBus):
             delay = sum(float(self._return_delay_s[self._index[s]]) for s in todo)
         self.stats.transactions += 1
         try:
-            port.reset_input_buffer()
+            # stale bytes (a late reply of an earlier transaction) go; asking first costs a
+            # FIONREAD, the flush itself a tcflush that is ten times dearer
+            if port.in_waiting:
+                port.reset_input_buffer()
             self._port_write(port, packet)
             deadline = (
                 time.perf_counter()
