@@ -275,6 +275,35 @@ def test_refuses_a_description_with_an_extra_servo(
 
 @pytest.mark.slow
 @pytest.mark.usefixtures("no_enable")
+def test_refuses_a_calibration_that_does_not_match_the_servos(
+    emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import dataclasses
+
+    from calib.fileio import save_calibration
+    from calib.model import calibration_from_description
+
+    d = emulated.description
+    cal = calibration_from_description(d, "small14-test")
+    # J5's recorded range is far from where its servo is: a horn re-mounted since, say
+    adr = emulated.robot.index.qpos_adr[d.joint_names.index("J5")]
+    q = float(emulated.robot.world.data.qpos[adr])
+    j5 = next(j for j in d.joints if j.name == "J5")
+    lo, hi = (q + 0.3, q + 0.4) if q + 0.4 < j5.upper_rad else (q - 0.4, q - 0.3)
+    joints = tuple(
+        dataclasses.replace(c, lower_rad=lo, upper_rad=hi) if c.joint == "J5" else c
+        for c in cal.joints
+    )
+    path = tmp_path / "small14-test.toml"
+    save_calibration(dataclasses.replace(cal, joints=joints), path, description=d)
+    text = _refused(emulated, tmp_path, capsys, "--calib", str(path))
+    line = next(x for x in text.splitlines() if x.startswith("✗ calibration"))
+    assert "joint J5" in line and "calibrate servos" in line, line
+    assert "joint J4" not in line
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("no_enable")
 def test_refuses_when_the_operator_does_not_confirm_the_tare(
     emulated: Emulated,
     tmp_path: Path,
