@@ -14,7 +14,8 @@ Behaviour (what a host sees on :attr:`Ft300Emulator.port`):
   for another slave or broadcast get no reply.  Replies leave after the wire time of the
   request and the reply (a pty has no baud rate of its own).
 * **Stream**: a 16-byte frame every 10 ms of wall time (deadline-paced), ``20 4E``, six int16
-  little-endian counts, CRC-16/MODBUS of the first 14 bytes.  While streaming, Modbus requests
+  little-endian counts, CRC-16/MODBUS of the first 14 bytes; each frame is sampled when it is
+  due and arrives whole after its wire time (8.3 ms at 19 200 Bd).  While streaming, Modbus requests
   are ignored; 50 consecutive 0xFF bytes stop the stream (the emulator requires the full 50
   of the vendor driver) and the sensor is back in Modbus mode.
 
@@ -228,6 +229,8 @@ class Ft300Emulator:
         self._silent = False
         self._stream_t0 = math.nan
         self._ff_run = 0
+        #: the stream frame on its way: when its last byte arrives (monotonic s), its bytes
+        self._on_wire: tuple[float, bytes] | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._counts = np.zeros(6)
@@ -324,6 +327,8 @@ class Ft300Emulator:
             now = time.monotonic()
             if self._streaming:
                 timeout = max(0.0, next_frame - now)
+                if self._on_wire is not None:
+                    timeout = min(timeout, max(0.0, self._on_wire[0] - now))
             elif rx:
                 timeout = max(0.0, last_rx + gap - now)
             else:
@@ -340,6 +345,7 @@ class Ft300Emulator:
                     self._watch_for_stop(data)
                     if not self._streaming:
                         rx.clear()
+                        self._on_wire = None  # the frame being sent is cut off
                 else:
                     rx += data
                     last_rx = now
@@ -347,6 +353,10 @@ class Ft300Emulator:
                 request, rx = bytes(rx), bytearray()
                 if self._serve(request):
                     next_frame = time.monotonic() + STREAM_PERIOD_S
+            if self._on_wire is not None and now >= self._on_wire[0]:
+                self._send(self._on_wire[1])
+                self._on_wire = None
+                self.frames_sent += 1
             if self._streaming and now >= next_frame:
                 self._stream_one(now)
                 next_frame += STREAM_PERIOD_S
@@ -376,8 +386,9 @@ class Ft300Emulator:
         if self._silent:
             return
         self._sample(self._counts, self._gravity)
-        self._send(build_stream_frame([int(c) for c in self._counts]))
-        self.frames_sent += 1
+        frame = build_stream_frame([int(c) for c in self._counts])
+        # sampled now, its last byte arrives after the frame's wire time (8.3 ms at 19200 Bd)
+        self._on_wire = (now + self._wire_s(len(frame)), frame)
 
     def _sample(self, out: NDArray[np.float64], gravity: NDArray[np.float64] | None = None) -> None:
         """The six counts into ``out`` (and the accelerometer's reading into ``gravity``)."""
