@@ -10,6 +10,10 @@ one hinge joint per robot joint, named like the description's joint, and one pos
 of the same name driving it; sensors ``"ft_force"`` (force) and ``"ft_torque"`` (torque) at
 site ``"ft_site"``.
 
+:class:`SimServoGroup` makes one one-joint :class:`SimServoBus` per joint, separate servos as
+the emulators have them, whose models it advances in one batch (a few numpy operations for all
+of them instead of a Python call per servo).
+
 Servo electrical and thermal figures come from ``description.servo`` when the description has
 one (its fields are read one by one with :func:`getattr`; an absent or NaN figure, the
 description's "not modelled", takes the default of :class:`SimServoParams`).  Each joint's
@@ -19,6 +23,7 @@ speed limit is its ``max_velocity_radps``, else the servo's no-load speed.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import mujoco
@@ -181,8 +186,9 @@ class SimServoBus(ServoBus):
         self._sent_buf = np.zeros(n)
         self._step = np.zeros(n)
         self._tmp = np.zeros(n)
-        self._t_thermal = math.nan
-        self._t_write = math.nan
+        # One-element arrays, not floats, so that a SimServoGroup can share them.
+        self._t_thermal = np.full(1, math.nan)
+        self._t_write = np.full(1, math.nan)
         self._fail_next_read: str | None = None
         self._fail_next_write: str | None = None
 
@@ -290,7 +296,7 @@ class SimServoBus(ServoBus):
         self._overload_timer[:] = 0.0
         self._latched[:] = 0
         self._reported[:] = 0
-        self._t_thermal = self.world.time_s
+        self._t_thermal[0] = self.world.time_s
 
     def _recover(self) -> None:
         if not self._resolved:
@@ -323,7 +329,7 @@ class SimServoBus(ServoBus):
         model.actuator_gainprm[self._act] = self._gain0
         model.actuator_biasprm[self._act] = self._bias0
         self._torque_on[:] = True
-        self._t_write = self.world.time_s
+        self._t_write[0] = self.world.time_s
 
     def _deactivate(self) -> None:
         for i in range(len(self.joint_names)):
@@ -355,14 +361,14 @@ class SimServoBus(ServoBus):
         now = self.world.time_s
         sent, step = self._sent_buf, self._step
         np.clip(goal_rad, self._lower, self._upper, out=sent)
-        np.multiply(self.max_velocity_radps, max(0.0, now - self._t_write), out=step)
+        np.multiply(self.max_velocity_radps, max(0.0, now - float(self._t_write[0])), out=step)
         np.subtract(self._last_goal, step, out=self._tmp)
         np.maximum(sent, self._tmp, out=sent)
         np.add(self._last_goal, step, out=self._tmp)
         np.minimum(sent, self._tmp, out=sent)
         self.world.data.ctrl[self._act] = sent
         self._last_goal[:] = sent
-        self._t_write = now
+        self._t_write[0] = now
         return sent
 
     # ------------------------------------------------------------------ internals
@@ -387,17 +393,22 @@ class SimServoBus(ServoBus):
     def _update(self) -> None:
         """Advance the thermal and overload models to now and latch new errors."""
         now = self.world.time_s
-        dt = now - self._t_thermal
-        self._t_thermal = now
+        dt = float(now - self._t_thermal[0])
+        self._t_thermal[0] = now
         if dt > 0.0:  # not NaN (never configured), nor a reset world (time went back), nor
             # zero (a write right after a read: nothing advanced, skip the model's cost)
             self._advance_models(dt)
-        for i in np.flatnonzero(self._temperature >= self.overheat_c):
-            self._latched[i] |= np.uint32(ERROR_OVERHEATING)
-            self._torque_off(int(i))
-        for i in np.flatnonzero(self._overload_timer >= self.overload_time_s):
-            self._latched[i] |= np.uint32(ERROR_OVERLOAD)
-            self._torque_off(int(i))
+        # .any() first: the search for the joints costs more than the check, and finds none
+        hot = self._temperature >= self.overheat_c
+        if hot.any():
+            for i in np.flatnonzero(hot):
+                self._latched[i] |= np.uint32(ERROR_OVERHEATING)
+                self._torque_off(int(i))
+        tired = self._overload_timer >= self.overload_time_s
+        if tired.any():
+            for i in np.flatnonzero(tired):
+                self._latched[i] |= np.uint32(ERROR_OVERLOAD)
+                self._torque_off(int(i))
 
     def _advance_models(self, dt: float) -> None:
         """Advance the thermal and overload timers by ``dt`` seconds of held effort."""
@@ -418,14 +429,291 @@ class SimServoBus(ServoBus):
         self._temperature += alpha * (effort - self._temperature)
 
     def _report_new_latches(self) -> None:
-        new = np.flatnonzero(self._latched & ~self._reported)
-        if new.size:
+        fresh = self._latched & ~self._reported
+        if fresh.any():
+            new = np.flatnonzero(fresh)
             self._reported[:] = self._latched
             raise DeviceFaultError(
                 self.name,
                 f"hardware error on {self._describe(new)}: torque off until reboot",
                 joint=self.joint_names[int(new[0])],
             )
+
+
+#: The per-joint state a :class:`SimServoGroup` shares with its buses (SimServoBus attributes).
+_SHARED = (
+    "_lower",
+    "_upper",
+    "max_velocity_radps",
+    "_qadr",
+    "_dadr",
+    "_act",
+    "_torque_on",
+    "_temperature",
+    "_overload_timer",
+    "_latched",
+    "_reported",
+    "_last_goal",
+    "_t_thermal",
+    "_t_write",
+)
+
+
+class SimServoGroup:
+    """One one-joint :class:`SimServoBus` per joint, run in batches: separate servos (as the
+    emulators have) at the cost of one bus.
+
+    Each bus of :attr:`buses` is a servo of its own, and alone it behaves exactly as a lone
+    one-joint bus: its own lifecycle, torque, thermal model, latch and fault injection, so one
+    servo latched, failing or off touches none of the others.  The group keeps the buses'
+    per-joint state in shared arrays (element ``i`` is ``buses[i]``'s), so that :meth:`write`
+    and :meth:`read` do what a ``write`` / ``read`` of each member bus would do, in a few numpy
+    operations for all of them (a bus that would fail, or whose fault injection is armed, goes
+    through its own ``write`` / ``read``).
+
+    The figures (``servo``, ``overheat_c``, ``overload_ratio``, ``overload_time_s``) are
+    given here, one set per group (``overheat_c`` may be per bus), and the batches use them as
+    given: set the buses' attributes of the same names only through a new group.
+
+    Args:
+        world: the simulated world; the buses must be the only writers of these actuators.
+        description: the robot description (joint limits, speed limits, servo figures).
+        joint_names: one joint per bus, in the order of :attr:`buses`.
+        names: each bus's device name (default ``"sim servo <joint>"``).
+        servo: servo figures of every bus (default: :meth:`SimServoParams.from_description`).
+        overheat_c: temperature (°C) at or above which the overheating bit latches: one for
+            all, or one per bus.
+        overload_ratio, overload_time_s: as for :class:`SimServoBus` (ratio, s).
+
+    Raises:
+        ValueError: a joint is not in the description or repeated, a count does not match
+            the joints, or a limit is not positive.
+    """
+
+    def __init__(
+        self,
+        world: SimWorld,
+        description: RobotDescription,
+        joint_names: Sequence[str],
+        *,
+        names: Sequence[str] | None = None,
+        servo: SimServoParams | None = None,
+        overheat_c: float | Sequence[float] = 70.0,
+        overload_ratio: float = 1.0,
+        overload_time_s: float = 1.0,
+    ) -> None:
+        joints = tuple(joint_names)
+        n = len(joints)
+        if len(set(joints)) != n:
+            raise ValueError(f"servo group: repeated joint in {joints}")
+        labels = tuple(names) if names is not None else tuple(f"sim servo {j}" for j in joints)
+        heat = [float(overheat_c)] * n if isinstance(overheat_c, float | int) else overheat_c
+        if len(labels) != n or len(heat) != n:
+            raise ValueError(f"servo group: {n} joints, {len(labels)} names, {len(heat)} limits")
+        figures = SimServoParams.from_description(description) if servo is None else servo
+        self.world = world
+        self.servo = figures
+        self.overheat_c = np.array(heat, dtype=float)
+        self.overload_ratio = overload_ratio
+        self.overload_time_s = overload_time_s
+        self.buses = tuple(
+            SimServoBus(
+                world,
+                description,
+                (joint,),
+                name=label,
+                servo=figures,
+                overheat_c=limit,
+                overload_ratio=overload_ratio,
+                overload_time_s=overload_time_s,
+            )
+            for joint, label, limit in zip(joints, labels, self.overheat_c.tolist(), strict=True)
+        )
+        # The shared arrays take each bus's initial values, then the bus works on its element.
+        self._lower = np.zeros(n)
+        self._upper = np.zeros(n)
+        self.max_velocity_radps = np.zeros(n)
+        self._qadr = np.zeros(n, dtype=np.intp)
+        self._dadr = np.zeros(n, dtype=np.intp)
+        self._act = np.zeros(n, dtype=np.intp)
+        self._torque_on = np.zeros(n, dtype=bool)
+        self._temperature = np.zeros(n)
+        self._overload_timer = np.zeros(n)
+        self._latched = np.zeros(n, dtype=np.uint32)
+        self._reported = np.zeros(n, dtype=np.uint32)
+        self._last_goal = np.zeros(n)
+        self._t_thermal = np.zeros(n)
+        self._t_write = np.zeros(n)
+        # What each bus's HAL read() and write() return: JointStates fields and sent goals.
+        self._out = JointStates.empty(n)
+        self._sent = np.full(n, math.nan)
+        for i, bus in enumerate(self.buses):
+            for attr in _SHARED:
+                shared = getattr(self, attr)
+                shared[i] = getattr(bus, attr)[0]
+                setattr(bus, attr, shared[i : i + 1])
+            o = self._out
+            bus._states = JointStates(
+                o.position_rad[i : i + 1],
+                o.velocity_radps[i : i + 1],
+                o.effort_nm[i : i + 1],
+                o.temperature_c[i : i + 1],
+                o.voltage_v[i : i + 1],
+                o.load_ratio[i : i + 1],
+                o.error_flags[i : i + 1],
+            )
+            bus._sent = self._sent[i : i + 1]
+
+    @property
+    def temperatures_c(self) -> FloatArray:
+        """Modelled temperature of each bus's servo (°C), a copy."""
+        return self._temperature.copy()
+
+    @property
+    def latched_flags(self) -> NDArray[np.uint32]:
+        """Latched hardware-error bits of each bus, a copy."""
+        return self._latched.copy()
+
+    def write(self, members: NDArray[np.intp], goal_rad: FloatArray) -> list[int]:
+        """``buses[members[k]].write(goal_rad[k:k + 1])`` for every ``k`` (distinct members),
+        each independent of the others: a bus whose write raises a
+        :class:`~robot_runtime.errors.HalError` does as it would alone (a latch or an injected
+        error puts it in FAULT; a bus not ACTIVE is left as it is), and the others still write.
+
+        Returns:
+            The members whose write raised a HalError.
+
+        Raises:
+            ValueError: ``goal_rad`` does not match ``members`` (nothing is written), or a
+                goal is not finite (raised by that bus's write once the batch has written;
+                the buses written one by one after it are not).
+        """
+        goals = np.asarray(goal_rad, dtype=float)
+        idx = np.asarray(members, dtype=np.intp)
+        if goals.shape != idx.shape:
+            raise ValueError(f"servo group: {goals.size} goals for {idx.size} members")
+        buses = self.buses
+        finite = np.isfinite(goals).tolist()
+        alone = [
+            k
+            for k, i in enumerate(idx.tolist())
+            if buses[i].state is not Lifecycle.ACTIVE
+            or buses[i]._fail_next_write is not None
+            or not finite[k]
+        ]
+        if alone:
+            keep = np.ones(idx.size, dtype=bool)
+            keep[alone] = False
+            b, g = idx[keep], goals[keep]
+        else:
+            b, g = idx, goals
+        now = self.world.time_s
+        failed: list[int] = []
+        if b.size:
+            self._update(b, now)
+            new = (self._latched[b] & ~self._reported[b]) != 0
+            if new.any():
+                # The bus raises its new latch itself (its model is already at ``now``).
+                failed += self._alone_write(b[new], g[new])
+                b, g = b[~new], g[~new]
+            step = self.max_velocity_radps[b] * np.maximum(now - self._t_write[b], 0.0)
+            last = self._last_goal[b]
+            sent = np.clip(g, self._lower[b], self._upper[b])
+            np.maximum(sent, last - step, out=sent)
+            np.minimum(sent, last + step, out=sent)
+            self.world.data.ctrl[self._act[b]] = sent
+            self._last_goal[b] = sent
+            self._t_write[b] = now
+            self._sent[b] = sent
+        if alone:
+            # last: a non-finite goal raises ValueError, as the bus's own write does
+            failed += self._alone_write(idx[alone], goals[alone])
+        return failed
+
+    def read(self, members: NDArray[np.intp]) -> list[int]:
+        """``buses[i].read()`` for every ``i`` in ``members`` (distinct), each independent of
+        the others (see :meth:`write`); each bus's readings are in what its ``read()``
+        returns.
+
+        Returns:
+            The members whose read raised a HalError.
+        """
+        idx = np.asarray(members, dtype=np.intp)
+        buses = self.buses
+        alone = [
+            i
+            for i in idx.tolist()
+            if buses[i].state not in (Lifecycle.INACTIVE, Lifecycle.ACTIVE)
+            or buses[i]._fail_next_read is not None
+        ]
+        b = np.setdiff1d(idx, alone, assume_unique=True) if alone else idx
+        failed: list[int] = []
+        if b.size:
+            now = self.world.time_s
+            self._update(b, now)
+            data, out = self.world.data, self._out
+            out.position_rad[b] = data.qpos[self._qadr[b]]
+            out.velocity_radps[b] = data.qvel[self._dadr[b]]
+            effort = data.actuator_force[self._act[b]]
+            out.effort_nm[b] = effort
+            out.temperature_c[b] = self._temperature[b]
+            out.voltage_v[b] = self.servo.nominal_voltage_v
+            np.abs(effort, out=effort)
+            effort /= self.servo.stall_torque_nm
+            out.load_ratio[b] = effort
+            out.error_flags[b] = self._latched[b]
+            for i in b.tolist():
+                buses[i]._states.stamp_s = now
+            new = b[(self._latched[b] & ~self._reported[b]) != 0]
+            alone += new.tolist()  # the bus raises its new latch itself
+        for i in alone:
+            try:
+                buses[i].read()
+            except HalError:
+                failed.append(i)
+        return failed
+
+    def _alone_write(self, idx: NDArray[np.intp], goals: FloatArray) -> list[int]:
+        failed = []
+        for i, goal in zip(idx.tolist(), goals.tolist(), strict=True):
+            try:
+                self.buses[i].write(np.array([goal]))
+            except HalError:
+                failed.append(i)
+        return failed
+
+    def _update(self, b: NDArray[np.intp], now: float) -> None:
+        """:meth:`SimServoBus._update` of the buses ``b`` at time ``now`` (s)."""
+        dt = now - self._t_thermal[b]
+        self._t_thermal[b] = now
+        moved = dt > 0.0  # as a lone bus: not NaN, time not gone back, not zero
+        if moved.all():
+            self._advance_models(b, dt)
+        elif moved.any():
+            self._advance_models(b[moved], dt[moved])
+        hot = b[self._temperature[b] >= self.overheat_c[b]]
+        tired = b[self._overload_timer[b] >= self.overload_time_s]
+        for i in hot.tolist():
+            self._latched[i] |= np.uint32(ERROR_OVERHEATING)
+            self.buses[i]._torque_off(0)
+        for i in tired.tolist():
+            self._latched[i] |= np.uint32(ERROR_OVERLOAD)
+            self.buses[i]._torque_off(0)
+
+    def _advance_models(self, b: NDArray[np.intp], dt: FloatArray) -> None:
+        """:meth:`SimServoBus._advance_models` of the buses ``b``, each by its ``dt`` (s);
+        the same operations in the same order, element by element."""
+        s = self.servo
+        effort = np.abs(self.world.data.actuator_force[self._act[b]])
+        loaded = effort >= self.overload_ratio * s.stall_torque_nm
+        self._overload_timer[b] = np.where(loaded, self._overload_timer[b] + dt, 0.0)
+        effort /= s.torque_constant_nm_per_a
+        np.square(effort, out=effort)
+        effort *= s.winding_resistance_ohm * s.thermal_resistance_c_per_w
+        effort += s.ambient_c
+        alpha = -np.expm1(-dt / s.thermal_time_constant_s)
+        temperature = self._temperature[b]
+        self._temperature[b] = temperature + alpha * (effort - temperature)
 
 
 class SimForceTorqueSensor(ForceTorqueSensor):

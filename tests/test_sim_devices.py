@@ -612,3 +612,96 @@ def test_ft_configure_checks_the_model() -> None:
     with pytest.raises(HalError, match="no sensor 'ft_torque'"):
         sensor.configure()
     assert state(sensor) is Lifecycle.FAULT
+
+
+# --------------------------------------------------------------------------- servo group
+
+
+def test_servo_group_matches_lone_buses_through_faults_and_lifecycles() -> None:
+    """The batched group of one-joint buses (the Dynamixel emulator's servos) does exactly what
+    14 lone buses do, call for call: random writes, reads, physics steps, injected faults and
+    lifecycle changes, compared bit for bit after every operation."""
+    import contextlib
+
+    from robot_runtime.description import load_description
+    from sim_backend.devices import SimServoGroup
+    from sim_backend.mjcf import build_model
+
+    d = load_description("small14")
+    joints = d.joint_names
+    n = len(joints)
+    figures = SimServoParams(thermal_time_constant_s=2.0, stall_torque_nm=0.3)  # heats, overloads
+    heat = [60.0 + i for i in range(n)]
+    wa = SimWorld(build_model(d), keyframe="home")
+    wb = SimWorld(build_model(d), keyframe="home")
+    lone = [
+        SimServoBus(wa, d, (j,), name=f"s {j}", servo=figures, overheat_c=h, overload_time_s=0.3)
+        for j, h in zip(joints, heat, strict=True)
+    ]
+    group = SimServoGroup(
+        wb, d, joints, names=[f"s {j}" for j in joints], servo=figures, overheat_c=heat,
+        overload_time_s=0.3,
+    )  # fmt: skip
+    grouped = group.buses
+    for bus in (*lone, *grouped):
+        bus.configure()
+    rng = np.random.default_rng(3)
+    seen: set[str] = set()
+
+    def same(tag: str) -> None:
+        assert np.array_equal(wa.data.qpos, wb.data.qpos), tag
+        assert np.array_equal(wa.data.ctrl, wb.data.ctrl), tag
+        for a, b in zip(lone, grouped, strict=True):
+            assert a.state is b.state, (tag, a.name)
+            assert (a.fault_reason, a.fault_joint) == (b.fault_reason, b.fault_joint), tag
+            sa, sb = a._states, b._states
+            for f in ("position_rad", "velocity_radps", "effort_nm", "temperature_c",
+                      "error_flags"):  # fmt: skip
+                assert np.array_equal(getattr(sa, f), getattr(sb, f), equal_nan=True), (tag, f)
+            seen.add(b.state.value)
+
+    for it in range(1500):
+        op = rng.choice(["step", "write", "read", "fault", "life"], p=[0.3, 0.3, 0.25, 0.07, 0.08])
+        if op == "step":
+            k = int(rng.integers(1, 4))
+            wa.step(k)
+            wb.step(k)
+        elif op in ("write", "read"):
+            m = rng.choice(n, size=int(rng.integers(1, n + 1)), replace=False)
+            goals = rng.uniform(-1.5, 1.5, m.size)
+            for i, g in zip(m, goals, strict=True):
+                with contextlib.suppress(HalError):
+                    if op == "write":
+                        lone[i].write(np.array([g]))
+                    else:
+                        lone[i].read()
+            if op == "write":
+                group.write(m.astype(np.intp), goals)
+            else:
+                group.read(m.astype(np.intp))
+        elif op == "fault":
+            i, kind = int(rng.integers(n)), int(rng.integers(4))
+            for bus in (lone[i], grouped[i]):
+                if kind == 0:
+                    bus.set_temperature(joints[i], heat[i] + 1)
+                elif kind == 1:
+                    bus.inject_error(joints[i], 0x20)
+                elif kind == 2:
+                    bus.inject_write_error()
+                else:
+                    bus.inject_read_error()
+        else:
+            i = int(rng.integers(n))
+            for bus in (lone[i], grouped[i]):
+                with contextlib.suppress(HalError):
+                    if bus.state is Lifecycle.INACTIVE:
+                        bus.activate()
+                    elif bus.state is Lifecycle.ACTIVE:
+                        bus.deactivate()
+                    elif bus.state is Lifecycle.FAULT:
+                        bus.set_temperature(joints[i], 25.0)
+                        bus.deactivate()
+                        bus.reboot(joints[i])
+                        bus.recover()
+        same(f"{it} {op}")
+    assert {"active", "inactive", "fault"} <= seen  # the run went through every state

@@ -5,7 +5,9 @@ instruction parser and status builder (an emulator sharing the driver's codec wo
 bugs; golden packets from ``protocols/README.md`` pin both).  The servos are backed by the
 simulation: each one drives its joint through its own :class:`~sim_backend.devices.SimServoBus`
 (torque on/off per servo, rate limit, thermal model, error latch) on a
-:class:`~sim_backend.world.SimWorld`, so the simulated joints move and report.
+:class:`~sim_backend.world.SimWorld`, so the simulated joints move and report.  The sim servos
+are one :class:`~sim_backend.devices.SimServoGroup`: their position loops run in one batch per
+loop period, each servo still on its own (one latched, off or removed leaves the others be).
 
 Behaviour (README 1.5-1.10):
 
@@ -69,7 +71,7 @@ import numpy as np
 from robot_runtime.description import RobotDescription
 from robot_runtime.errors import HalError
 from robot_runtime.hal import Lifecycle
-from sim_backend.devices import ERROR_OVERLOAD, SimServoBus
+from sim_backend.devices import ERROR_OVERLOAD, SimServoBus, SimServoGroup
 from sim_backend.emulators.pty import PtyPort
 from sim_backend.world import SimWorld
 
@@ -376,6 +378,7 @@ _PRESENT_FROM = 120  # addresses from here on are measured when read
 _PRESENT = struct.Struct("<HBBhhiiiiHBB")
 _I32 = struct.Struct("<i")
 _U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
 
 
 @dataclass(frozen=True, slots=True)
@@ -554,7 +557,6 @@ class _Servo:
         self.turn_offset = 0  # ticks removed by Clear
         self.goal_joint = math.nan
         self.setpoint_joint = math.nan
-        self.cmd = np.zeros(1)
         figures = bus.servo
         self.stall_torque_nm = figures.stall_torque_nm
         self.torque_constant_nm_per_a = figures.torque_constant_nm_per_a
@@ -730,23 +732,24 @@ class DynamixelEmulator:
         self._dadr = np.zeros(len(chain), dtype=np.intp)
         self._act = np.zeros(len(chain), dtype=np.intp)
         self._servos: list[_Servo] = []
+        limits = [_TABLES[spec.model].items["temperature_limit"].default for spec in chain]
         with self.lock:
-            for i, spec in enumerate(chain):
+            # One sim servo per servo, run in batches (the position loops of every physics
+            # period in a few numpy operations instead of one Python call per servo).
+            self._group = SimServoGroup(
+                world,
+                description,
+                [spec.joint for spec in chain],
+                names=[f"{name} id {spec.servo_id} ({spec.joint})" for spec in chain],
+                overheat_c=[float(70 if limit is None else limit) for limit in limits],
+            )
+            for i, (spec, bus) in enumerate(zip(chain, self._group.buses, strict=True)):
                 jid = world.id_of(mujoco.mjtObj.mjOBJ_JOINT, spec.joint, name)
                 self._qadr[i] = model.jnt_qposadr[jid]
                 self._dadr[i] = model.jnt_dofadr[jid]
                 self._act[i] = world.id_of(mujoco.mjtObj.mjOBJ_ACTUATOR, spec.joint, name)
-                table = _TABLES[spec.model]
-                limit = table.items["temperature_limit"].default
-                bus = SimServoBus(
-                    world,
-                    description,
-                    (spec.joint,),
-                    name=f"{name} id {spec.servo_id} ({spec.joint})",
-                    overheat_c=float(limit if limit is not None else 70),
-                )
                 bus.configure()
-                servo = _Servo(spec, i, bus, table)
+                servo = _Servo(spec, i, bus, _TABLES[spec.model])
                 servo.put("baud_rate", baud_code)
                 servo.put("return_delay_time", return_delay_time)
                 servo.put("status_return_level", status_return_level)
@@ -1474,35 +1477,43 @@ class DynamixelEmulator:
             else:
                 bus.inject_error(sched.joint, ERROR_OVERLOAD)
         dt = self._period_steps * self.world.timestep_s
+        members: list[int] = []
+        setpoints: list[float] = []
         for s in self._servos:
-            bus = s.bus
-            if bus.state is Lifecycle.ACTIVE and not math.isnan(s.goal_joint):
-                profile = s.get("profile_velocity")
+            if s.bus.state is Lifecycle.ACTIVE and not math.isnan(s.goal_joint):
+                profile = _U32.unpack_from(s.mem, 112)[0]  # Profile Velocity
                 if profile > 0 and not math.isnan(s.setpoint_joint):
                     step = profile * _RADPS_PER_VELOCITY_UNIT * dt
                     delta = s.goal_joint - s.setpoint_joint
                     s.setpoint_joint += max(-step, min(step, delta))
                 else:
                     s.setpoint_joint = s.goal_joint
-                s.cmd[0] = s.setpoint_joint
-                with contextlib.suppress(HalError):
-                    bus.write(s.cmd)
-            self._latch(s)
+                members.append(s.index)
+                setpoints.append(s.setpoint_joint)
+        if members:
+            # each sim servo's write, as its own: a failing one (a latch) goes to FAULT alone
+            self._group.write(np.array(members, dtype=np.intp), np.array(setpoints))
+        self._latch()
 
     def _poll_buses(self) -> None:
-        for s in self._servos:
-            if s.bus.state in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
-                with contextlib.suppress(HalError):
-                    s.bus.read()  # advances the thermal model, latches new errors
-            self._latch(s)
+        live = (Lifecycle.INACTIVE, Lifecycle.ACTIVE)
+        members = [s.index for s in self._servos if s.bus.state in live]
+        if members:
+            # advances the thermal models, latches new errors (each servo on its own)
+            self._group.read(np.array(members, dtype=np.intp))
+        self._latch()
 
-    @staticmethod
-    def _latch(s: _Servo) -> None:
-        s.temperature_c = float(s.bus.temperatures_c[0])
-        flags = int(s.bus.latched_flags[0]) & 0xFF
-        if flags and flags & ~s.hw_error:
-            s.mem[70] = s.hw_error | flags
-            s.mem[64] = 0
+    def _latch(self) -> None:
+        """Each servo's temperature and new latched errors from its sim servo into its
+        table (Hardware Error Status; a latch switches Torque Enable off)."""
+        temperatures = self._group.temperatures_c.tolist()
+        latched = self._group.latched_flags.tolist()
+        for s, temperature, flags in zip(self._servos, temperatures, latched, strict=True):
+            s.temperature_c = temperature
+            flags &= 0xFF
+            if flags and flags & ~s.hw_error:
+                s.mem[70] = s.hw_error | flags
+                s.mem[64] = 0
 
     # ------------------------------------------------------------------ lookups
 
