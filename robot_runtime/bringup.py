@@ -96,12 +96,13 @@ def open_ports(
     sb = hardware.servo_bus
     ids = sorted(sid for sid, _ in expected.values())
     where = sb.port if sb.kind == "dynamixel" else f"{sb.interface}:{sb.channel}"
+    timeout_s = max(0.02, sb.timeout_ms / 1e3)  # the config's reply timeout, as the bus's
     try:
         if sb.kind == "dynamixel":
-            raw = scanner(sb.port, (sb.baud,), ids=ids, timeout_s=max(0.02, sb.timeout_ms / 1e3))
+            raw = scanner(sb.port, (sb.baud,), ids=ids, timeout_s=timeout_s)
             found = [Found(int(f.servo_id), str(f.model), int(f.firmware)) for f in raw]
         else:
-            raw = scanner(sb.interface, sb.channel, ids, bitrate=sb.bitrate)
+            raw = scanner(sb.interface, sb.channel, ids, bitrate=sb.bitrate, timeout_s=timeout_s)
             found = [Found(int(a.motor_id)) for a in raw]
     except HalError as exc:
         return StepResult(name, False, f"servo bus {where}: {exc}"), []

@@ -49,6 +49,10 @@ def available(kind: str) -> list[str]:
     return sorted(names)
 
 
+#: A config folder's kind in the singular, for messages (``hardware`` has no plural).
+_SINGULAR = {"robots": "robot", "scenarios": "scenario", "controllers": "controller"}
+
+
 def resolve(kind: str, name_or_path: str) -> Path:
     """Find a config file by name (``paper``) or by path (``my/scenario.toml``).
 
@@ -59,15 +63,14 @@ def resolve(kind: str, name_or_path: str) -> Path:
     if candidate.suffix == ".toml" or os.sep in name_or_path or "/" in name_or_path:
         if candidate.is_file():
             return candidate
-        raise UnknownNameError(name_or_path, "", None, f"no such {kind[:-1]} file")
+        raise UnknownNameError(name_or_path, "", None, f"no such {_SINGULAR.get(kind, kind)} file")
     for root in config_roots():
         path = root / kind / f"{name_or_path}.toml"
         if path.is_file():
             return path
     known = ", ".join(available(kind)) or "none"
-    raise UnknownNameError(
-        f"<{kind[:-1]} name>", "", name_or_path, f"unknown {kind[:-1]}; known: {known}"
-    )
+    one = _SINGULAR.get(kind, kind)
+    raise UnknownNameError(f"<{one} name>", "", name_or_path, f"unknown {one}; known: {known}")
 
 
 def load_toml(path: Path) -> Table:
