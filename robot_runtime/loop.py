@@ -300,13 +300,14 @@ def run_closed_loop(
     truth = TruthSample()
     dt = control_dt_s
 
+    # the bring-up's events count from its start (a wall-clock plant's time is the host's)
     t_start = plant.time_s
     try:
-        body.configure(t_start)
-        body.enable(t_start)
+        body.configure(0.0)
+        body.enable(plant.time_s - t_start)
         # tare with the bar unloaded while the servos hold the standing pose
         for _ in range(tare_samples):
-            est.add_tare_sample(body.read(plant.time_s))
+            est.add_tare_sample(body.read(plant.time_s - t_start))
             body.write(body.safety.last_sent, dt)
             plant.advance(dt)
         est.tare()
