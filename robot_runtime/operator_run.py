@@ -9,6 +9,8 @@ torque off and writes ``summary.json`` and the trace into ``--out`` as ``sim`` d
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import math
 import signal
 import sys
@@ -30,6 +32,7 @@ from robot_runtime.errors import ConfigError
 from robot_runtime.hardware import CAN_INTERFACES, HardwareConfig
 from robot_runtime.loop import FT_TIMEOUT_S, LoopResult, TruthSample, trace_columns
 from robot_runtime.safety import SafetyStage
+from robot_runtime.transport.link import DEFAULT_ENDPOINT
 
 FloatArray = NDArray[np.float64]
 
@@ -93,6 +96,18 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "--trace-format", choices=("npz", "csv"), default="npz", help="trace file format"
     )
     parser.add_argument(
+        "--listen",
+        default=DEFAULT_ENDPOINT,
+        metavar="ENDPOINT",
+        help="serve the e-stop, disable and status services here while the robot is under "
+        f"torque, for `robot-runtime estop --connect ENDPOINT` (default {DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument(
+        "--no-listen", action="store_true", help="serve no services (Ctrl-C stops the run)"
+    )
+    parser.add_argument("--prefix", help="key prefix of the services (default robots/ROBOT)")
+    parser.add_argument("--zenoh-config", type=Path, metavar="FILE", help="a zenoh JSON5 file")
+    parser.add_argument(
         "--record",
         type=Path,
         metavar="FILE",
@@ -113,6 +128,8 @@ class WallPlant:
     def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self._clock = clock
         self.stop = threading.Event()
+        #: Who asked for the stop (Ctrl-C, the e-stop service...).
+        self.stop_reason = self.STOP
 
     @property
     def time_s(self) -> float:
@@ -125,10 +142,12 @@ class WallPlant:
     def truth(self, out: TruthSample) -> None:
         """No simulator: everything stays NaN; a requested stop is reported as ``fell``."""
         if self.stop.is_set():
-            out.fell = self.STOP
+            out.fell = self.stop_reason
 
-    def request_stop(self) -> None:
-        """End the run at the next tick (Ctrl-C)."""
+    def request_stop(self, reason: str = STOP) -> None:
+        """End the run at the next tick (Ctrl-C, or a service call); the first reason stays."""
+        if not self.stop.is_set():
+            self.stop_reason = reason
         self.stop.set()
 
 
@@ -172,16 +191,113 @@ class BroughtUpBody:
 
     def disable(self, t: float = math.nan, reason: str = "disabled") -> None:
         if self.plant.stop.is_set():
-            self.inner.hold(t, WallPlant.STOP)
+            why = self.plant.stop_reason
+            self.inner.hold(t, why)
             deadline = time.monotonic() + self.hold_s
             while time.monotonic() < deadline:
                 self.inner.write(self.inner.safety.last_sent, 0.02)
                 time.sleep(0.02)
-            reason = f"{WallPlant.STOP}: held {self.hold_s:.1f} s, then torque off"
+            reason = f"{why}: held {self.hold_s:.1f} s, then torque off"
         self.inner.disable(t, reason)
 
     def estop(self, t: float = math.nan, reason: str = "e-stop") -> None:
         self.inner.estop(t, reason)
+
+
+class StopRequestedError(Exception):
+    """A service call asked the run to stop while it was not in control yet (soft start)."""
+
+
+class RunServices:
+    """The services of a running ``robot-runtime run`` (the body node's keys and messages, so
+    ``robot-runtime estop|disable|status --connect ENDPOINT`` work against it).
+
+    ``estop`` and ``disable`` stop the run as Ctrl-C does: hold, then torque off (during the
+    soft start: torque off at once).  ``status`` answers a JSON object (mode, time, steps, bar
+    force, the hottest joint).  ``enable``, ``clear_estop`` and ``tare`` are refused: they
+    belong to a body node.  Calls are queued by zenoh's threads and answered by the control
+    loop's thread, once a tick (during the soft start, once a step of it).
+    """
+
+    STOPS = ("estop", "disable")
+
+    def __init__(self, link: Any, calls: Any, plant: WallPlant, robot: str) -> None:
+        self.link = link
+        self.calls = calls
+        self.plant = plant
+        self.robot = robot
+        self.mode = "soft_start"
+        self.last: dict[str, Any] = {}
+
+    @classmethod
+    def open(cls, args: argparse.Namespace, robot: str, plant: WallPlant) -> RunServices:
+        """Listen on ``args.listen``.
+
+        Raises:
+            ConfigError, LinkError: a bad endpoint or zenoh file, or the endpoint is taken.
+        """
+        from robot_runtime.transport.keys import SERVICES, Keys
+        from robot_runtime.transport.link import Link, LinkSettings, ServiceQueue
+
+        if args.zenoh_config is not None and not args.zenoh_config.is_file():
+            raise ConfigError(str(args.zenoh_config), "", None, "no such zenoh config file")
+        settings = LinkSettings(listen=(args.listen,), config_file=args.zenoh_config)
+        link = Link(settings, Keys.for_robot(robot, args.prefix), "body")
+        calls = ServiceQueue()
+        try:
+            link.serve(SERVICES, calls)
+            link.announce("body")
+        except BaseException:
+            link.close()
+            raise
+        return cls(link, calls, plant, robot)
+
+    @property
+    def where(self) -> str:
+        """Endpoint and prefix, for the operator."""
+        return f"{', '.join(self.link.settings.listen)} (prefix {self.link.keys.prefix})"
+
+    def poll(self) -> None:
+        """Answer every queued call (the loop's thread)."""
+        from robot_runtime.transport import messages as msg
+
+        for call in self.calls.drain():
+            if call.name in self.STOPS:
+                self.plant.request_stop(f"{call.name} (service)")
+                ok, words = True, f"{call.name}: stopping: holding, then torque off"
+            elif call.name == "status":
+                ok = True
+                words = json.dumps(
+                    {"robot": self.robot, "mode": self.mode, "stopping": self.plant.stop.is_set()}
+                    | self.last,
+                    default=str,
+                )
+            else:
+                ok, words = (
+                    False,
+                    (
+                        f"refused: {call.name} is a body node's service; `robot-runtime run` "
+                        "serves estop, disable and status"
+                    ),
+                )
+            with contextlib.suppress(Exception):  # the caller went away: nothing to answer
+                self.link.answer(call, msg.encode_ack(ok, words))
+
+    def sleeper(self) -> Callable[[float], None]:
+        """A ``sleep`` for the soft start that answers calls and raises
+        :class:`StopRequestedError` once a stop was asked."""
+
+        def sleep(dt: float) -> None:
+            self.poll()
+            if self.plant.stop.is_set():
+                raise StopRequestedError(self.plant.stop_reason)
+            time.sleep(dt)
+
+        return sleep
+
+    def close(self) -> None:
+        """Stop serving (idempotent)."""
+        self.link.close()
 
 
 def status_printer(
@@ -301,6 +417,8 @@ def run_operator(args: argparse.Namespace) -> int:
         out("robot-runtime: refused: " + step.words)
         return EXIT_REFUSED
 
+    plant = WallPlant()
+    services: RunServices | None = None
     try:
         step, found = bringup.open_ports(
             hardware, expected, body.sensor, servo_scanner(hardware.servo_bus.kind)
@@ -352,18 +470,44 @@ def run_operator(args: argparse.Namespace) -> int:
             return refuse(step)
         out(step.line())
 
+        if not args.no_listen:
+            from robot_runtime.errors import LinkError
+
+            try:
+                services = RunServices.open(args, description.name, plant)
+            except (LinkError, ConfigError) as exc:
+                return refuse(
+                    bringup.StepResult(
+                        "services",
+                        False,
+                        f"{exc} (pass another --listen endpoint, or --no-listen)",
+                    )
+                )
+            out(f"✓ services: estop, disable and status on {services.where}")
         controller = PaperController(SagittalModel.from_description(description), params)
         _hip, q0 = initial_pose(description, controller)
-        step = bringup.soft_start(body, q0, dt)
+        try:
+            step = bringup.soft_start(
+                body, q0, dt, sleep=services.sleeper() if services else time.sleep
+            )
+        except StopRequestedError as exc:
+            body.close_quietly()
+            if services is not None:
+                services.close()
+            out(f"✗ soft start: stopped by {exc}: torque off")
+            return EXIT_FAULT
         out(step.line())
         if not step.ok:
             body.close_quietly()
+            if services is not None:
+                services.close()
             return EXIT_FAULT
 
     except BaseException:
         body.close_quietly()  # Ctrl-C or an error during the bring-up: torque off
+        if services is not None:
+            services.close()
         raise
-    plant = WallPlant()
     wrapped = BroughtUpBody(body, plant)
     previous = None
     if threading.current_thread() is threading.main_thread():
@@ -404,6 +548,18 @@ def run_operator(args: argparse.Namespace) -> int:
             record_row(row)
             status_line(row)
 
+    if services is not None:
+        services.mode = "control"
+        hooks = on_tick
+        serve = services.poll
+        cols = trace_columns(description.joint_names)
+        i_s = {c: cols.index(c) for c in ("t", "step_count", "f_x", "margin_static")}
+
+        def on_tick(row: NDArray[np.float64]) -> None:
+            hooks(row)
+            services.last = {k: float(row[i]) for k, i in i_s.items()}
+            serve()
+
     result = None
     try:
         result = run_closed_loop(
@@ -424,13 +580,16 @@ def run_operator(args: argparse.Namespace) -> int:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
         closing = body.close_quietly()
+        if services is not None:
+            services.close()
         if rec is not None:
             rec.close(result)  # complete up to where the run stopped
     result.events.extend(closing)
-    if result.fell == WallPlant.STOP:
+    if plant.stop.is_set() and result.fell == plant.stop_reason:
         result.fell = None
         result.fall_time_s = None
-        out("  stopped by the operator: held, then torque off")
+        who = "the operator" if plant.stop_reason == WallPlant.STOP else plant.stop_reason
+        out(f"  stopped by {who}: held, then torque off")
     with warnings.catch_warnings():  # the truth columns are all NaN on hardware
         warnings.simplefilter("ignore", RuntimeWarning)
         summary = session.summarise_session(result, params, description.name, scenario_name, dt)

@@ -68,7 +68,9 @@ def run(target: HardwareTarget, *extra: str) -> int:
     Ctrl-C reaches run's own handler: hold, then torque off)."""
     parser = argparse.ArgumentParser()
     add_run_arguments(parser)
-    return run_operator(parser.parse_args(["--hardware", target.config, *target.port_args, *extra]))
+    return run_operator(
+        parser.parse_args(["--hardware", target.config, "--no-listen", *target.port_args, *extra])
+    )
 
 
 def dynamixel_torque_enable(

@@ -106,11 +106,15 @@ def emulated(tmp_path: Path) -> Iterator[Emulated]:
 
 
 def _args(emu: Emulated, out: Path, *extra: str) -> argparse.Namespace:
+    """``run``'s arguments; without ``--listen`` in ``extra``, no services (``--no-listen``:
+    the default endpoint may be taken on a shared machine)."""
     parser = argparse.ArgumentParser()
     add_run_arguments(parser)
+    listen = () if "--listen" in extra else ("--no-listen",)
     return parser.parse_args(
-        ["--hardware", emu.hardware, "--emulated", str(emu.ports), "--out", str(out), *extra]
-    )
+        ["--hardware", emu.hardware, "--emulated", str(emu.ports), "--out", str(out), *listen,
+         *extra]
+    )  # fmt: skip
 
 
 @pytest.fixture
@@ -210,6 +214,67 @@ def test_ctrl_c_holds_then_turns_torque_off(
     assert not emulated.any_torque_on()
 
 
+@pytest.mark.slow
+def test_the_estop_service_holds_then_turns_torque_off(
+    emulated: Emulated,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from robot_runtime import operator_run
+    from robot_runtime.loop import trace_columns
+    from robot_runtime.remote.brain_cli import free_port
+    from robot_runtime.transport.keys import Keys
+    from robot_runtime.transport.link import Link, LinkSettings
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    i_t = trace_columns(emulated.description.joint_names).index("t")
+    real_printer = operator_run.status_printer
+    in_control = threading.Event()
+    replies: dict[str, tuple[bool, str]] = {}
+
+    def printer(*args: Any, **kwargs: Any) -> Any:
+        status_line = real_printer(*args, **kwargs)
+
+        def hook(row: np.ndarray) -> None:
+            if row[i_t] >= 1.0:
+                in_control.set()
+            status_line(row)
+
+        return hook
+
+    def operator_at_another_terminal() -> None:
+        if not in_control.wait(60.0):
+            return
+        link = Link(LinkSettings(connect=(endpoint,)), Keys.for_robot("small14"), "dashboard")
+        try:
+            for name in ("status", "enable", "estop"):
+                replies[name] = link.call(name, "", 5.0)
+        finally:
+            link.close()
+
+    monkeypatch.setattr(operator_run, "status_printer", printer)
+    caller = threading.Thread(target=operator_at_another_terminal, daemon=True)
+    caller.start()
+    rc = run_operator(_args(emulated, out, "--yes", "--listen", endpoint, "--duration", "30"))
+    caller.join(10.0)
+    text = capsys.readouterr().out
+    assert rc == EXIT_OK, text
+    assert f"✓ services: estop, disable and status on {endpoint}" in text
+    ok, status = replies["status"]
+    assert ok and json.loads(status)["mode"] == "control" and json.loads(status)["t"] >= 1.0
+    ok, words = replies["enable"]
+    assert not ok and "body node's service" in words
+    assert replies["estop"][0], replies
+    assert "stopped by estop (service): held, then torque off" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["duration_s"] < 20.0
+    events = [e["event"] for e in summary["events"]]
+    assert events.index("hold") < events.index("torque_off")
+    assert not emulated.any_torque_on()
+
+
 def _refused(emu: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str], *extra: str) -> str:
     rc = run_operator(_args(emu, tmp_path / "out", "--yes", "--duration", "2", *extra))
     text = capsys.readouterr().out
@@ -300,6 +365,22 @@ def test_refuses_a_calibration_that_does_not_match_the_servos(
     line = next(x for x in text.splitlines() if x.startswith("✗ calibration"))
     assert "joint J5" in line and "calibrate servos" in line, line
     assert "joint J4" not in line
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("no_enable")
+def test_refuses_when_the_service_endpoint_is_taken(
+    emulated: Emulated, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        endpoint = f"tcp/127.0.0.1:{held.getsockname()[1]}"
+        text = _refused(emulated, tmp_path, capsys, "--listen", endpoint)
+    line = next(x for x in text.splitlines() if x.startswith("✗ services"))
+    assert endpoint in line and "--no-listen" in line, line
 
 
 @pytest.mark.slow
