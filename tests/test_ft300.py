@@ -603,7 +603,7 @@ def test_a_lost_start_echo_is_confirmed_by_the_stream(world: SimWorld) -> None:
 def test_a_start_without_echo_or_stream_is_a_named_error(world: SimWorld) -> None:
     with Ft300Emulator(world, lose_start_echo=True, stream_stops_after_s=0.0) as emu:
         sensor = Ft300Sensor(emu.port, reply_timeout_s=0.05)
-        with pytest.raises(CommunicationError, match="no echo and no stream") as info:
+        with pytest.raises(CommunicationError, match="no valid Modbus reply and no stream") as info:
             sensor.configure()
         assert emu.port in str(info.value) and "register 410" in str(info.value)
         sensor.close()

@@ -304,35 +304,14 @@ class Ft300Sensor(ForceTorqueSensor):
             CommunicationError: neither an echo nor a stream after every attempt.
         """
         address = codec.REGISTERS["output_mode"].address
-        what = f"start of the stream (write 0x0200 to register {address})"
-        request = codec.start_stream_request(self.slave)
-        last = "no reply"
-        attempts = self.retries + 1
-        for _ in range(attempts):
-            try:
-                ser.reset_input_buffer()
-                ser.write(request)
-                ser.flush()
-                reply = self._read_reply(ser, codec.FC_WRITE_MULTIPLE, 1)
-                if reply:
-                    try:
-                        codec.parse_write_reply(reply, address, 1, self.slave)
-                        return
-                    except codec.ModbusExceptionError as exc:
-                        raise DeviceFaultError(self.name, f"{what} on {self.port}: {exc}") from exc
-                    except codec.Ft300ProtocolError as exc:
-                        last = str(exc)
-                else:
-                    last = f"no reply within {self.reply_timeout_s * 1e3:.0f} ms"
-                if self._stream_seen(ser, reply):
-                    return
-            except _PORT_ERRORS as exc:
-                raise self._port_failed(exc) from exc
-        raise CommunicationError(
-            self.name,
-            f"{what}: no echo and no stream from slave {self.slave} on {self.port} after "
-            f"{attempts} attempts at {self.baud} Bd (last: {last}); check the baud rate (the "
-            "FT 300 talks at 19200 Bd), the wiring and the power",
+        self._transact(
+            ser,
+            codec.start_stream_request(self.slave),
+            codec.FC_WRITE_MULTIPLE,
+            1,
+            lambda f: codec.parse_write_reply(f, address, 1, self.slave),
+            f"start of the stream (write 0x0200 to register {address})",
+            confirmed=self._stream_seen,
         )
 
     def _stream_seen(self, ser: Any, head: bytes) -> bool:
@@ -351,7 +330,7 @@ class Ft300Sensor(ForceTorqueSensor):
         return False
 
     def _read_registers(self, ser: Any, address: int, count: int, what: str) -> list[int]:
-        return self._transact(
+        values = self._transact(
             ser,
             codec.read_holding_request(address, count, self.slave),
             codec.FC_READ_HOLDING,
@@ -359,6 +338,8 @@ class Ft300Sensor(ForceTorqueSensor):
             lambda f: codec.parse_read_reply(f, count, self.slave),
             f"read of the {what} (registers {address}..{address + count - 1})",
         )
+        assert values is not None  # only a confirmed request returns nothing
+        return values
 
     def _transact(
         self,
@@ -368,8 +349,11 @@ class Ft300Sensor(ForceTorqueSensor):
         count: int,
         parse: Callable[[bytes], T],
         what: str,
-    ) -> T:
-        """One Modbus request and its reply, with retries.
+        confirmed: Callable[[Any, bytes], bool] | None = None,
+    ) -> T | None:
+        """One Modbus request and its reply, with retries.  ``confirmed(ser, reply)``, if
+        given, is asked after an attempt without a valid reply whether the request took effect
+        anyway (then ``None`` is returned and nothing is retried).
 
         Raises:
             DeviceFaultError: the sensor answered with a Modbus exception.
@@ -387,17 +371,24 @@ class Ft300Sensor(ForceTorqueSensor):
                 raise self._port_failed(exc) from exc
             if not reply:
                 last = f"no reply within {self.reply_timeout_s * 1e3:.0f} ms"
-                continue
+            else:
+                try:
+                    return parse(reply)
+                except codec.ModbusExceptionError as exc:
+                    raise DeviceFaultError(self.name, f"{what} on {self.port}: {exc}") from exc
+                except codec.Ft300ProtocolError as exc:
+                    last = str(exc)
             try:
-                return parse(reply)
-            except codec.ModbusExceptionError as exc:
-                raise DeviceFaultError(self.name, f"{what} on {self.port}: {exc}") from exc
-            except codec.Ft300ProtocolError as exc:
-                last = str(exc)
+                if confirmed is not None and confirmed(ser, reply):
+                    return None
+            except _PORT_ERRORS as exc:
+                raise self._port_failed(exc) from exc
+            if reply:
                 time.sleep(0.005)  # let the rest of a garbled reply arrive, then flush it
+        also = " and no stream" if confirmed is not None else ""
         raise CommunicationError(
             self.name,
-            f"{what}: no valid Modbus reply from slave {self.slave} on {self.port} after "
+            f"{what}: no valid Modbus reply{also} from slave {self.slave} on {self.port} after "
             f"{attempts} attempts at {self.baud} Bd (last: {last}); check the baud rate (the "
             "FT 300 talks at 19200 Bd), the wiring and the power",
         )
