@@ -170,14 +170,7 @@ def _parser() -> argparse.ArgumentParser:
         "round trip of a ping per servo, each servo's Return Delay Time, the USB adapter's "
         "latency timer on Linux, a full state read; predict the achievable loop rate.",
     )
-    doc.add_argument("--robot", default="small14", help="robot name or TOML path")
-    doc.add_argument("--hardware", required=True, help="hardware config name or TOML path")
-    doc.add_argument(
-        "--emulated",
-        type=Path,
-        metavar="FILE",
-        help="take the ports from the JSON line `robot-runtime emulate` wrote",
-    )
+    argtypes.add_hardware_arguments(doc)
     doc.add_argument(
         "--rate",
         type=_duration,
@@ -198,14 +191,7 @@ def _parser() -> argparse.ArgumentParser:
 
     cal = sub.add_parser("calibrate", help="calibrate the servos or the F/T sensor, or verify")
     cal.add_argument("what", choices=("servos", "ft", "verify"))
-    cal.add_argument("--robot", default="small14", help="robot name or TOML path")
-    cal.add_argument("--hardware", required=True, help="hardware config name or TOML path")
-    cal.add_argument(
-        "--emulated",
-        type=Path,
-        metavar="FILE",
-        help="take the ports from the JSON line `robot-runtime emulate` wrote",
-    )
+    argtypes.add_hardware_arguments(cal)
     cal.add_argument("--calib", type=Path, required=True, help="the calibration file")
     cal.add_argument(
         "--joint", action="append", default=[], help="recalibrate only this joint (repeatable)"

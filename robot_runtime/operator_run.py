@@ -26,10 +26,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robot_runtime import bringup
+from robot_runtime.argtypes import add_hardware_arguments
 from robot_runtime.argtypes import duration as positive_duration
 from robot_runtime.body import Body, BodyEvent, Observation
 from robot_runtime.errors import ConfigError
-from robot_runtime.hardware import CAN_INTERFACES, HardwareConfig
+from robot_runtime.hardware import HardwareConfig
 from robot_runtime.loop import FT_TIMEOUT_S, LoopResult, TruthSample, trace_columns
 from robot_runtime.safety import SafetyStage
 from robot_runtime.transport.link import DEFAULT_ENDPOINT
@@ -49,33 +50,8 @@ HOLD_S = 0.5
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``robot-runtime run``."""
-    parser.add_argument("--robot", default="small14", help="robot name or TOML path")
-    parser.add_argument("--hardware", required=True, help="hardware config name or TOML path")
+    add_hardware_arguments(parser)
     parser.add_argument("--calib", type=Path, help="calibration file to verify and drive with")
-    parser.add_argument(
-        "--emulated",
-        type=Path,
-        metavar="FILE",
-        help="take the ports from the JSON line `robot-runtime emulate` wrote",
-    )
-    parser.add_argument(
-        "--servo-port",
-        metavar="PORT",
-        help="servo bus serial port or pyserial URL (overrides the hardware config's)",
-    )
-    parser.add_argument(
-        "--can-channel",
-        metavar="CHANNEL",
-        help="CAN channel of the MIT bus (overrides the hardware config's)",
-    )
-    parser.add_argument(
-        "--can-interface",
-        choices=CAN_INTERFACES,
-        help="python-can interface of the MIT bus (overrides the hardware config's)",
-    )
-    parser.add_argument(
-        "--ft-port", metavar="PORT", help="F/T sensor serial port (overrides the hardware config's)"
-    )
     parser.add_argument(
         "--yes", action="store_true", help="do not ask the operator to confirm the F/T tare"
     )

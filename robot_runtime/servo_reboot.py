@@ -15,7 +15,6 @@ Exit codes: 0 every servo cleared; 1 a servo still latched or did not come back;
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
@@ -46,19 +45,9 @@ def recovery_hint(hardware_kind: str, hardware_name: str, joints: list[str]) -> 
 
 def add_reboot_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``robot-runtime reboot``."""
-    parser.add_argument("--robot", default="small14", help="robot name or TOML path")
-    parser.add_argument("--hardware", required=True, help="hardware config name or TOML path")
-    parser.add_argument(
-        "--emulated",
-        type=Path,
-        metavar="FILE",
-        help="take the ports from the JSON line `robot-runtime emulate` wrote",
-    )
-    parser.add_argument(
-        "--servo-port",
-        metavar="PORT",
-        help="servo bus serial port or pyserial URL (overrides the hardware config's)",
-    )
+    from robot_runtime.argtypes import add_hardware_arguments
+
+    add_hardware_arguments(parser)
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument(
         "--joint", action="append", metavar="J", help="the joint whose servo to reboot (repeat)"
