@@ -593,6 +593,7 @@ def _assert_recording_whole(ran: Ran) -> None:
         ("emulated-mitcan", "heat:J3", ("protection", "J3 (left knee)", "let it cool"), ()),
         # the servo's own latch (no warning first): named, with the command that recovers it
         (HARDWARE, "overheat:J3", ("J3", "overheating", "robot-runtime reboot"), ()),
+        ("emulated-mitcan", "overheat:J3", ("J3", "over-temperature", "power cycle"), ()),
         # a servo dropping off the bus: torque off on every servo still there
         (HARDWARE, "drop:J7", ("J7", "no reply"), ("J7",)),
         ("emulated-mitcan", "drop:J7", ("J7", "no reply"), ("J7",)),

@@ -119,16 +119,13 @@ def _run_faulted(
 @pytest.mark.parametrize(
     ("hardware", "spec", "words"),
     [
+        # the other faults, and 1 % corrupted packets, are tests/test_run.py's fault matrix
+        # through the operator's run (the same drivers and loop, more checked)
         ("emulated-dynamixel", "overheat:J3@1.5", ("J3", "overheat")),
-        ("emulated-dynamixel", "drop:J7@1.5", ("J7",)),
-        ("emulated-dynamixel", "bus_gone@1.5", ("dynamixel",)),
-        ("emulated-dynamixel", "ft_stop@1.5", ("FT 300", "stopped streaming")),
         ("emulated-mitcan", "overheat:J3@1.5", ("J3",)),
-        ("emulated-mitcan", "drop:J7@1.5", ("J7",)),
-        ("emulated-mitcan", "bus_gone@1.5", ("MIT CAN",)),
     ],
 )
-def test_each_fault_ends_in_a_named_error_and_torque_off(
+def test_a_latched_servo_ends_the_session_in_a_named_error_and_torque_off(
     hardware: str,
     spec: str,
     words: tuple[str, ...],
@@ -145,17 +142,6 @@ def test_each_fault_ends_in_a_named_error_and_torque_off(
     assert "estop" in events or "torque_off" in events
     # fault times count from the emulator's start; the loop's clock starts after the 0.1 s tare
     assert 1.35 <= r.trace[-1, 0] < 2.5  # stopped shortly after the fault, not before
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("hardware", ["emulated-dynamixel", "emulated-mitcan"])
-def test_one_percent_corrupted_packets_are_survived(
-    hardware: str, small14: RobotDescription, params: ControllerParams
-) -> None:
-    r = _run_faulted(small14, params, hardware, "crc:1%", duration=3.0)
-    assert r.fault is None, r.fault
-    assert r.fell is None
-    assert len(r.trace) == round(3.0 / DT)
 
 
 @pytest.mark.slow
