@@ -99,6 +99,57 @@ class LoopBody(Protocol):
     def estop(self, t: float = ..., reason: str = ...) -> None: ...
 
 
+class BodyWrapper:
+    """A loop body around another (``inner``): every call and property goes to it; a
+    subclass overrides what it changes (a recording, the operator's brought-up body)."""
+
+    def __init__(self, inner: LoopBody) -> None:
+        self.inner = inner
+
+    @property
+    def safety(self) -> SafetyStage:
+        """The inner body's safety stage."""
+        return self.inner.safety
+
+    @property
+    def sensor(self) -> _Named:
+        """The inner body's F/T sensor."""
+        return self.inner.sensor
+
+    @property
+    def events(self) -> list[BodyEvent]:
+        """The inner body's events."""
+        return self.inner.events
+
+    def configure(self, t: float = math.nan) -> None:
+        """The inner body's :meth:`LoopBody.configure`."""
+        self.inner.configure(t)
+
+    def enable(self, t: float = math.nan) -> None:
+        """The inner body's :meth:`LoopBody.enable`."""
+        self.inner.enable(t)
+
+    def read(self, t: float = math.nan) -> Observation:
+        """The inner body's :meth:`LoopBody.read`."""
+        return self.inner.read(t)
+
+    def write(self, requested_rad: FloatArray, dt: float) -> FloatArray:
+        """The inner body's :meth:`LoopBody.write` (rad, s)."""
+        return self.inner.write(requested_rad, dt)
+
+    def hold(self, t: float, reason: str) -> None:
+        """The inner body's :meth:`LoopBody.hold`."""
+        self.inner.hold(t, reason)
+
+    def disable(self, t: float = math.nan, reason: str = "disabled") -> None:
+        """The inner body's :meth:`LoopBody.disable`."""
+        self.inner.disable(t, reason)
+
+    def estop(self, t: float = math.nan, reason: str = "e-stop") -> None:
+        """The inner body's :meth:`LoopBody.estop`."""
+        self.inner.estop(t, reason)
+
+
 class Plant(Protocol):
     """Where time passes: the simulator steps physics, hardware just lets time go by."""
 

@@ -28,11 +28,16 @@ from numpy.typing import NDArray
 from robot_runtime import bringup
 from robot_runtime.argtypes import add_hardware_arguments
 from robot_runtime.argtypes import duration as positive_duration
-from robot_runtime.body import Body, BodyEvent, Observation
+from robot_runtime.body import Body, BodyEvent
 from robot_runtime.errors import ConfigError
 from robot_runtime.hardware import HardwareConfig
-from robot_runtime.loop import FT_TIMEOUT_S, LoopResult, TruthSample, trace_columns
-from robot_runtime.safety import SafetyStage
+from robot_runtime.loop import (
+    FT_TIMEOUT_S,
+    BodyWrapper,
+    LoopResult,
+    TruthSample,
+    trace_columns,
+)
 from robot_runtime.transport.link import DEFAULT_ENDPOINT
 
 FloatArray = NDArray[np.float64]
@@ -127,57 +132,35 @@ class WallPlant:
         self.stop.set()
 
 
-class BroughtUpBody:
+class BroughtUpBody(BodyWrapper):
     """A :class:`Body` the bring-up already configured and enabled, for ``run_closed_loop``:
     ``configure`` does nothing, ``enable`` re-syncs the safety stage to the measured pose
     (torque is already on), and ``disable`` after an operator stop holds first."""
 
     def __init__(self, body: Body, plant: WallPlant, hold_s: float = HOLD_S) -> None:
-        self.inner = body
+        super().__init__(body)
+        self.body = body
         self.plant = plant
         self.hold_s = hold_s
 
-    @property
-    def safety(self) -> SafetyStage:
-        return self.inner.safety
-
-    @property
-    def sensor(self) -> Any:
-        return self.inner.sensor
-
-    @property
-    def events(self) -> list[BodyEvent]:
-        return self.inner.events
-
     def configure(self, t: float = math.nan) -> None:
-        self.inner.events.append(BodyEvent(t, "configured", "by the bring-up"))
+        self.body.events.append(BodyEvent(t, "configured", "by the bring-up"))
 
     def enable(self, t: float = math.nan) -> None:
-        self.inner.safety.resync(self.inner.bus.read().position_rad)
-        self.inner.events.append(BodyEvent(t, "enabled", "torque on since the soft start"))
-
-    def read(self, t: float = math.nan) -> Observation:
-        return self.inner.read(t)
-
-    def write(self, requested_rad: FloatArray, dt: float) -> FloatArray:
-        return self.inner.write(requested_rad, dt)
-
-    def hold(self, t: float, reason: str) -> None:
-        self.inner.hold(t, reason)
+        self.body.safety.resync(self.body.bus.read().position_rad)
+        self.body.events.append(BodyEvent(t, "enabled", "torque on since the soft start"))
 
     def disable(self, t: float = math.nan, reason: str = "disabled") -> None:
+        body = self.body
         if self.plant.stop.is_set():
             why = self.plant.stop_reason
-            self.inner.hold(t, why)
+            body.hold(t, why)
             deadline = time.monotonic() + self.hold_s
             while time.monotonic() < deadline:
-                self.inner.write(self.inner.safety.last_sent, 0.02)
+                body.write(body.safety.last_sent, 0.02)
                 time.sleep(0.02)
             reason = f"{why}: held {self.hold_s:.1f} s, then torque off"
-        self.inner.disable(t, reason)
-
-    def estop(self, t: float = math.nan, reason: str = "e-stop") -> None:
-        self.inner.estop(t, reason)
+        body.disable(t, reason)
 
 
 class StopRequestedError(Exception):

@@ -47,14 +47,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robot_runtime.errors import RecordingError
+from robot_runtime.loop import BodyWrapper
 from robot_runtime.transport import messages as msg
 
 if TYPE_CHECKING:
-    from robot_runtime.body import BodyEvent, Observation
+    from robot_runtime.body import Observation
     from robot_runtime.control.params import ControllerParams
     from robot_runtime.description import RobotDescription
     from robot_runtime.loop import LoopBody, LoopResult, SensorMount
-    from robot_runtime.safety import SafetyStage
 
 FloatArray = NDArray[np.float64]
 
@@ -544,7 +544,7 @@ def observation_to_state(obs: Observation, sent_rad: FloatArray, out: msg.State)
     return out
 
 
-class RecordingBody:
+class RecordingBody(BodyWrapper):
     """A loop body that records what crosses it, around the real one.
 
     Each :meth:`read` is written as a STATE (the observation as the loop gets it: tare
@@ -555,7 +555,7 @@ class RecordingBody:
     """
 
     def __init__(self, inner: LoopBody, writer: RecordingWriter, n_joints: int) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.writer = writer
         self._state = msg.State.empty(n_joints)
         self._cmd = msg.Command(np.zeros(n_joints))
@@ -565,21 +565,6 @@ class RecordingBody:
         self._cmd_stamp = math.nan
         self._mode = "inactive"
         self._lifecycle = "unconfigured"
-
-    @property
-    def safety(self) -> SafetyStage:
-        """The inner body's safety stage."""
-        return self.inner.safety
-
-    @property
-    def sensor(self) -> Any:
-        """The inner body's F/T sensor."""
-        return self.inner.sensor
-
-    @property
-    def events(self) -> list[BodyEvent]:
-        """The inner body's events."""
-        return self.inner.events
 
     def _event(self, t: float, event: str, **fields: Any) -> None:
         self.writer.event(time.monotonic(), event, body_t=t if math.isfinite(t) else None, **fields)
