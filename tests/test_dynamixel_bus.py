@@ -246,6 +246,22 @@ def test_scan_finds_every_servo(description: RobotDescription) -> None:
         emu.close()
 
 
+def test_scan_of_named_ids_pings_a_silent_one_again(description: RobotDescription) -> None:
+    emu = make_emulator(description)
+    try:
+        emu.drop_next(2)  # the first two pings go unanswered (a stalled host, a glitch)
+        found = scan(emu.port, (BAUD,), ids=range(1, 15), timeout_s=0.01)
+        assert sorted(f.servo_id for f in found) == list(range(1, 15))  # once each
+        assert emu.stats.dropped_replies == 2
+        emu.remove_servo(5)
+        before = emu.stats.instructions
+        found = scan(emu.port, (BAUD,), ids=range(1, 15), timeout_s=0.01, retries=1)
+        assert sorted(f.servo_id for f in found) == [i for i in range(1, 15) if i != 5]
+        assert emu.stats.instructions - before == 14 + 1  # the missing one was asked twice
+    finally:
+        emu.close()
+
+
 # ---------------------------------------------------------------------- bring-up checks
 
 

@@ -578,3 +578,17 @@ def test_paced_emulator_never_beats_the_wire(
     finally:
         bus.close()
         emu.stop()
+
+
+def test_probe_asks_a_silent_actuator_again(rig: Rig) -> None:
+    from drivers.mitcan.bus import probe
+
+    found = probe("virtual", rig.channel, range(1, 15), timeout_s=0.05)
+    assert [r.motor_id for r in found] == list(range(1, 15))
+    rig.emu.drop_next_replies(2)  # two answers lost (a stalled host): asked again
+    found = probe("virtual", rig.channel, range(1, 15), timeout_s=0.05)
+    assert [r.motor_id for r in found] == list(range(1, 15))
+    rig.emu.set_missing("J5")
+    found = probe("virtual", rig.channel, range(1, 15), timeout_s=0.05, retries=1)
+    assert [r.motor_id for r in found] == [i for i in range(1, 15) if i != 5]
+    assert not any(rig.emu.motor_mode(j) for j in rig.emu.joint_names)  # torque stays off

@@ -179,52 +179,70 @@ def scan(
     *,
     ids: Iterable[int] | None = None,
     timeout_s: float = 0.02,
+    retries: int = 2,
 ) -> list[FoundServo]:
     """Find servos on ``url``: ping every id in ``ids`` (default 0..252 by broadcast ping) at
-    each rate of ``bauds``.
+    each rate of ``bauds``.  An id of ``ids`` that did not answer is pinged again, up to
+    ``retries`` times (a reply lost to a host stall is not a missing servo).
 
     Raises:
         CommunicationError: the port cannot be opened or fails.
     """
     device = f"dynamixel scan {url}"
     found: list[FoundServo] = []
+    asked = None if ids is None else list(ids)
     for baud in bauds:
         port = _open(url, baud, timeout_s, device)
         try:
-            stream = codec.PacketStream(max_length=64)
-            packets = (
-                [codec.ping(codec.BROADCAST_ID)] if ids is None else [codec.ping(i) for i in ids]
-            )
-            for packet in packets:
-                port.reset_input_buffer()
-                port.write(packet)
-                # Every servo answers in turn: read until the line stays quiet.
-                deadline = time.perf_counter() + _wire_s(14 * 253, baud) + 0.003 * 253
-                quiet_since = time.perf_counter()
-                while time.perf_counter() < deadline:
-                    chunk = port.read(port.in_waiting or 1)
-                    if chunk:
-                        stream.feed(chunk)
-                        quiet_since = time.perf_counter()
-                    elif time.perf_counter() - quiet_since >= timeout_s:
-                        break
-                while True:
-                    try:
-                        p = stream.next_packet()
-                    except codec.ProtocolError:
-                        continue
-                    if p is None:
-                        break
-                    if p.is_status and len(p.params) == 4:
-                        st = codec.StatusPacket.from_packet(p)
-                        number, firmware = codec.decode_ping_status(st)
-                        found.append(FoundServo(p.id, number, model_name(number), firmware, baud))
-                stream.clear()
+            if asked is None:
+                found += _ping(port, codec.BROADCAST_ID, baud, timeout_s)
+                continue
+            todo = asked
+            for _ in range(max(0, retries) + 1):
+                for sid in todo:
+                    found += _ping(port, sid, baud, timeout_s)
+                seen = {f.servo_id for f in found if f.baud == baud}
+                todo = [i for i in todo if i not in seen]
+                if not todo:
+                    break
         except _PORT_ERRORS as exc:
             raise CommunicationError(device, f"port {url} failed: {exc}") from exc
         finally:
             with contextlib.suppress(*_PORT_ERRORS):
                 port.close()
+    # a late reply may come during another ping: the same answer twice is one servo (two
+    # different answers under one id stay: an id clash)
+    return list(dict.fromkeys(found))
+
+
+def _ping(port: serial.SerialBase, sid: int, baud: int, timeout_s: float) -> list[FoundServo]:
+    """Ping ``sid`` (or broadcast) and collect every status that answers, until the line
+    stays quiet for ``timeout_s``."""
+    stream = codec.PacketStream(max_length=64)
+    port.reset_input_buffer()
+    port.write(codec.ping(sid))
+    # Every servo answers in turn: read until the line stays quiet.
+    deadline = time.perf_counter() + _wire_s(14 * 253, baud) + 0.003 * 253
+    quiet_since = time.perf_counter()
+    while time.perf_counter() < deadline:
+        chunk = port.read(port.in_waiting or 1)
+        if chunk:
+            stream.feed(chunk)
+            quiet_since = time.perf_counter()
+        elif time.perf_counter() - quiet_since >= timeout_s:
+            break
+    found: list[FoundServo] = []
+    while True:
+        try:
+            p = stream.next_packet()
+        except codec.ProtocolError:
+            continue
+        if p is None:
+            break
+        if p.is_status and len(p.params) == 4:
+            st = codec.StatusPacket.from_packet(p)
+            number, firmware = codec.decode_ping_status(st)
+            found.append(FoundServo(p.id, number, model_name(number), firmware, baud))
     return found
 
 

@@ -479,9 +479,11 @@ def probe(
     ranges: MitRanges | None = None,
     timeout_s: float = 0.02,
     bitrate: int | None = 1_000_000,
+    retries: int = 2,
 ) -> list[codec.MitReply]:
     """Find MIT actuators: send each id the *exit motor mode* frame (torque off: safe at
-    bring-up) and collect the state replies, matched by byte 0.
+    bring-up) and collect the state replies, matched by byte 0.  An id that did not answer is
+    asked again, up to ``retries`` times (a reply lost to a stall is not a missing actuator).
 
     Raises:
         CommunicationError: the interface cannot be opened.
@@ -501,22 +503,27 @@ def probe(
         raise CommunicationError(device, f"cannot open the interface: {exc}") from exc
     found: dict[int, codec.MitReply] = {}
     try:
-        for i in wanted:
-            bus.send(
-                can.Message(arbitration_id=i, data=codec.EXIT_MOTOR_MODE, is_extended_id=False)
-            )
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                msg = bus.recv(max(0.0, deadline - time.monotonic()))
-                if msg is None:
-                    break
-                try:
-                    reply = codec.parse_reply(bytes(msg.data), by_id)
-                except codec.FrameError:
-                    continue
-                found[reply.motor_id] = reply
-                if reply.motor_id == i:
-                    break
+        todo = wanted
+        for _ in range(max(0, retries) + 1):
+            for i in todo:
+                bus.send(
+                    can.Message(arbitration_id=i, data=codec.EXIT_MOTOR_MODE, is_extended_id=False)
+                )
+                deadline = time.monotonic() + timeout_s
+                while time.monotonic() < deadline:
+                    msg = bus.recv(max(0.0, deadline - time.monotonic()))
+                    if msg is None:
+                        break
+                    try:
+                        reply = codec.parse_reply(bytes(msg.data), by_id)
+                    except codec.FrameError:
+                        continue
+                    found[reply.motor_id] = reply
+                    if reply.motor_id == i:
+                        break
+            todo = [i for i in todo if i not in found]
+            if not todo:
+                break
     finally:
         bus.shutdown()
     return [found[i] for i in sorted(found)]
