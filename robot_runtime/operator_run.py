@@ -186,7 +186,9 @@ class RunServices:
         self.plant = plant
         self.robot = robot
         self.mode = "soft_start"
-        self.last: dict[str, Any] = {}
+        #: the newest trace row and where its status fields are (set by the loop's hook)
+        self.row: NDArray[np.float64] | None = None
+        self.fields: dict[str, int] = {}
 
     @classmethod
     def open(cls, args: argparse.Namespace, robot: str, plant: WallPlant) -> RunServices:
@@ -226,9 +228,11 @@ class RunServices:
                 ok, words = True, f"{call.name}: stopping: holding, then torque off"
             elif call.name == "status":
                 ok = True
+                row = self.row
+                now = {} if row is None else {k: float(row[i]) for k, i in self.fields.items()}
                 words = json.dumps(
                     {"robot": self.robot, "mode": self.mode, "stopping": self.plant.stop.is_set()}
-                    | self.last,
+                    | now,
                     default=str,
                 )
             else:
@@ -512,11 +516,11 @@ def run_operator(args: argparse.Namespace) -> int:
         hooks = on_tick
         serve = services.poll
         cols = trace_columns(description.joint_names)
-        i_s = {c: cols.index(c) for c in ("t", "step_count", "f_x", "margin_static")}
+        services.fields = {c: cols.index(c) for c in ("t", "step_count", "f_x", "margin_static")}
 
         def on_tick(row: NDArray[np.float64]) -> None:
             hooks(row)
-            services.last = {k: float(row[i]) for k, i in i_s.items()}
+            services.row = row  # read only when a status call comes
             serve()
 
     result = None
