@@ -98,6 +98,7 @@ def running(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Running]
         relax_after_ms=kw.get("relax_after_ms", 400.0),
         relax_action=kw.get("relax_action", "torque_off"),
         rearm_ramp_s=0.3,
+        stall_grace=kw.get("stall_grace", True),
     )
     description = load_description("small14")
     scenario = load_scenario("stand")
@@ -223,7 +224,13 @@ def test_hold_then_relax_as_the_event_log_shows(running: Running) -> None:
         last_cmd = brain.last_sent_wall
         wait_for(lambda: "relaxed" in r.node.events.names(), 5.0, "relaxed")
         hold, relaxed = r.event("watchdog_hold"), r.event("relaxed")
-        held_after = hold["wall_time"] - last_cmd
+        # a stall of the host in between restarts the count at the body's resume
+        resumed = [
+            e["wall_time"]
+            for e in read_events(r.log)
+            if e["event"] == "body_stalled" and last_cmd < e["wall_time"] <= hold["wall_time"]
+        ]
+        held_after = hold["wall_time"] - max([last_cmd, *resumed])
         # the hold comes within cmd_timeout + one cycle (+3 cycles and slack on a loaded host)
         assert 0.1 - 0.002 <= held_after <= 0.1 + 3 * DT + SLACK_S, held_after
         relaxed_after = relaxed["wall_time"] - hold["wall_time"]
@@ -245,6 +252,56 @@ def test_hold_then_relax_as_the_event_log_shows(running: Running) -> None:
         assert health["watchdog_holds"] == 1 and health["relaxes"] == 1
         assert math.isfinite(health["rtt_p50_ms"]) and health["rtt_p99_ms"] < 1000.0
         assert 4.0 < health["period_p50_ms"] < 6.0
+
+
+def _stall_the_interpreter(seconds: float) -> None:
+    """Keep every other Python thread of this process off the interpreter for ``seconds``:
+    the body's loop, the fake brain and the link's callbacks all stop, as on a host stall."""
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(10.0)
+    try:
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            pass
+    finally:
+        sys.setswitchinterval(interval)
+
+
+def test_a_stall_of_the_host_is_not_taken_for_a_lost_brain(running: Running) -> None:
+    r = running
+    q0 = latest(r).position_rad.copy()
+    with FakeBrain(r.endpoint, r.keys, q0) as brain:
+        enable_active(r, brain)
+        time.sleep(0.1)
+        for _ in range(3):
+            _stall_the_interpreter(0.3)  # three times the command timeout
+            time.sleep(0.2)
+        assert r.node.wd.mode == "active", [e["event"] for e in read_events(r.log)]
+        names = r.node.events.names()
+        assert "watchdog_hold" not in names
+        stalled = [e for e in read_events(r.log) if e["event"] == "body_stalled"]
+        assert len(stalled) >= 3 and r.node.wd.stalls >= 3
+        assert all("command timeout restarts" in e["reason"] for e in stalled)
+        assert r.node.status()["counters"]["body_stalls"] == r.node.wd.stalls
+        # a brain that really goes silent is still held, one timeout after it stopped
+        brain.paused.set()
+        wait_for(lambda: r.node.wd.mode == "hold", 2.0, "the hold")
+
+
+@pytest.mark.parametrize("running", [{"stall_grace": False}], indirect=True)
+def test_without_stall_grace_a_long_stall_holds(running: Running) -> None:
+    r = running
+    q0 = latest(r).position_rad.copy()
+    with FakeBrain(r.endpoint, r.keys, q0) as brain:
+        enable_active(r, brain)
+        for _ in range(5):
+            if r.node.wd.mode != "active":
+                break
+            _stall_the_interpreter(0.3)
+            time.sleep(0.1)
+        # the body's loop usually runs before the brain's queued command is read: a hold
+        wait_for(lambda: r.node.wd.mode in ("hold", "relaxed"), 2.0, "the hold")
+        assert "body_stalled" in r.node.events.names()
 
 
 def _valid(goal: np.ndarray, seq: int) -> bytes:

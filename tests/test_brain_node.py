@@ -12,6 +12,7 @@ import json
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +26,13 @@ from robot_runtime.description import RobotDescription, load_description
 from robot_runtime.errors import LinkError, MessageError
 from robot_runtime.model.sagittal import SagittalModel
 from robot_runtime.remote.brain_cli import free_port
-from robot_runtime.remote.brain_node import BrainResult, BrainSettings, run_brain
+from robot_runtime.remote.brain_node import (
+    BrainResult,
+    BrainSettings,
+    LinkStats,
+    StateFeed,
+    run_brain,
+)
 from robot_runtime.transport import messages as msg
 from robot_runtime.transport.keys import SERVICES, Keys
 from robot_runtime.transport.link import REALTIME, Link, LinkSettings, Mailbox, ServiceQueue
@@ -401,3 +408,69 @@ def test_messages_reject_what_the_fuzz_sends() -> None:
         with pytest.raises(MessageError):
             msg.decode_state(payload, 14)
     assert math.isnan(msg.decode_state(garbage(14, q, 7)[-1], 14)[1].position_rad[0])
+
+
+class _StubLink:
+    """Just enough of a Link for a StateFeed: the STATE queue is fed by the test."""
+
+    keys = Keys("robots/small14")
+
+    def subscribe(self, key: str, box: object) -> None:
+        self.box = box
+
+    def watch_presence(self, callback: Callable[[str, bool], None], key: str) -> None:
+        callback(key, True)
+
+
+class _LateWaker(threading.Event):
+    """A wake-up whose first wait returns ``late_s`` past its timeout (the host descheduled
+    the brain); later waits run ``then`` (a STATE arriving, or nothing) first."""
+
+    def __init__(self, late_s: float, then: Callable[[], object]) -> None:
+        super().__init__()
+        self.late_s, self.then, self.waits = late_s, then, 0
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self.waits += 1
+        assert timeout is not None
+        if self.waits == 1:
+            time.sleep(timeout + self.late_s)
+            return False
+        self.then()
+        return True
+
+
+def _feed() -> tuple[StateFeed, LinkStats, bytes]:
+    n = 14
+    stats = LinkStats(capacity=16)
+    feed = StateFeed(_StubLink(), n, stats)  # type: ignore[arg-type]
+    state = msg.State.empty(n)
+    state.position_rad[:] = 0.0
+    feed._queue.put(msg.encode_state(state, 1, time.monotonic()))
+    assert feed.wait_next(0.1)
+    return feed, stats, msg.encode_state(state, 2, time.monotonic())
+
+
+def test_a_stall_of_the_brain_is_not_taken_for_a_hung_body() -> None:
+    feed, stats, second = _feed()
+    # woke 200 ms late, then the STATE queued behind the stall comes: not a lost body
+    feed._queue.ready = _LateWaker(0.2, lambda: feed._queue.put(second))
+    t0 = time.monotonic()
+    assert feed.wait_next(0.1)
+    assert stats.stalls == 1 and stats.summary()["brain_stalls"] == 1
+    assert feed.header is not None and feed.header.seq == 2
+    assert time.monotonic() - t0 >= 0.3
+    # a body that sent nothing is still lost one state timeout after the brain woke
+    feed2, stats2, _ = _feed()
+    feed2._queue.ready = _LateWaker(0.2, lambda: time.sleep(0.1))
+    assert not feed2.wait_next(0.1)
+    assert stats2.stalls == 1
+    age = feed2.age_s()
+    assert 0.09 <= age < 0.3, age  # counted from the wake-up, not from the last STATE
+
+
+def test_a_wait_that_ends_on_time_is_no_stall() -> None:
+    feed, stats, _ = _feed()
+    assert not feed.wait_next(0.05)
+    assert stats.stalls == 0
+    assert feed.age_s() >= 0.05

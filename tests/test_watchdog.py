@@ -48,6 +48,7 @@ def _active(wd: Watchdog, t0: float = 0.0) -> float:
         ("rearm_ramp_s", 0.0),
         ("relax_action", "sleep"),
         ("cmd_timeout_ms", "100"),
+        ("stall_grace", "yes"),
     ],
 )
 def test_config_names_the_bad_field(field: str, value: object) -> None:
@@ -104,6 +105,50 @@ def test_hold_exactly_after_cmd_timeout() -> None:
     assert wd.mode == "hold"
     assert "100 ms" in trs[0].reason and "timeout" in trs[0].reason
     assert wd.holds == 1
+
+
+def test_a_stall_of_the_body_restarts_the_timeout_at_the_resume() -> None:
+    wd = _wd()
+    t = _active(wd)
+    wd.command(t)
+    resume = t + 0.25  # the body's loop did not run for 250 ms
+    wd.stalled(resume, 0.25)
+    trs = wd.step(resume)
+    assert _events(trs) == ["body_stalled"] and wd.mode == "active"
+    assert "250 ms" in trs[0].reason and wd.stalls == 1
+    # the command queued behind the stall keeps it active
+    assert wd.command(resume + 0.002)
+    assert wd.step(resume + 0.002 + TIMEOUT_S - 1e-6) == [] and wd.mode == "active"
+    # a brain that went silent is held one timeout after the resume, not later
+    wd2 = _wd()
+    t2 = _active(wd2)
+    wd2.command(t2)
+    wd2.stalled(t2 + 0.25, 0.25)
+    assert wd2.step(t2 + 0.25 + TIMEOUT_S - 1e-6)[-1].event == "body_stalled"
+    trs = wd2.step(t2 + 0.25 + TIMEOUT_S + 1e-6)
+    assert _events(trs) == ["watchdog_hold"] and "resumed from a stall" in trs[0].reason
+
+
+def test_without_stall_grace_the_stall_counts_against_the_brain() -> None:
+    wd = _wd(stall_grace=False)
+    t = _active(wd)
+    wd.command(t)
+    wd.stalled(t + 0.25, 0.25)
+    trs = wd.step(t + 0.25)
+    assert _events(trs) == ["body_stalled", "watchdog_hold"] and wd.mode == "hold"
+    assert "stall_grace off" in trs[0].reason
+
+
+def test_a_stall_while_not_driven_changes_nothing() -> None:
+    wd = _wd()
+    wd.stalled(1.0, 0.3)
+    assert wd.step(1.0) == [] and wd.stalls == 1 and wd.mode == "inactive"
+    # a lost presence token holds at once, stall or not
+    t = _active(wd, 2.0)
+    wd.brain(True, t)
+    wd.stalled(t + 0.2, 0.2)
+    wd.brain(False, t + 0.2)
+    assert _events(wd.step(t + 0.2))[-1] == "brain_lost" and wd.mode == "hold"
 
 
 def test_rearm_without_commands_holds_after_timeout() -> None:

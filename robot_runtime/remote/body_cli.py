@@ -98,6 +98,13 @@ def add_body_arguments(parser: argparse.ArgumentParser) -> None:
         help="ramp from the measured positions to the brain's goals after an enable (default 1)",
     )
     parser.add_argument(
+        "--no-stall-grace",
+        dest="stall_grace",
+        action="store_false",
+        help="count a stall of the body's own loop against the brain's command timeout "
+        "(default: the timeout restarts when the body runs again)",
+    )
+    parser.add_argument(
         "--rate",
         type=_positive,
         metavar="HZ",
@@ -138,6 +145,7 @@ def run_body(args: argparse.Namespace) -> int:
             relax_after_ms=args.relax_after_ms,
             relax_action=args.relax_action,
             rearm_ramp_s=args.rearm_ramp_s,
+            stall_grace=args.stall_grace,
         )
     except ValueError as exc:
         raise ConfigError("<command line>", "", None, str(exc)) from None

@@ -225,6 +225,10 @@ class BodyNode:
         self._readable = False
         self._wrench_stamp = math.nan
         self._wrench_fresh_t = math.nan
+        # a gap between cycles this long (s) is a stall of the body's own loop (see
+        # Watchdog.stalled): half the command timeout, and never under four periods
+        self._stall_s = max(0.5e-3 * watchdog.cmd_timeout_ms, 4.0 * cycle_dt_s)
+        self._last_cycle = math.nan
         self._mono0 = time.monotonic()
         self._t0 = plant.time_s if plant is not None else 0.0
         self._last_rx_bad = ""
@@ -312,6 +316,7 @@ class BodyNode:
             relax_after_ms=self.config.relax_after_ms,
             relax_action=self.config.relax_action,
             rearm_ramp_s=self.config.rearm_ramp_s,
+            stall_grace=self.config.stall_grace,
         )
         try:
             self.body.configure(t)
@@ -326,6 +331,13 @@ class BodyNode:
         now = time.monotonic()
         c = self.counters
         c.cycles += 1
+        gap = now - self._last_cycle
+        self._last_cycle = now
+        if gap > self._stall_s:
+            # the host descheduled this loop: what queued behind the stall is read before
+            # anyone is blamed for silence (the brain's commands, the F/T stream)
+            self.wd.stalled(now, gap)
+            self._wrench_fresh_t = math.nan
         while self._presence.changes:
             alive = self._presence.changes.popleft()
             self._last_seq = None  # a new brain numbers its commands afresh
@@ -696,6 +708,7 @@ class BodyNode:
                 "relax_after_ms": self.config.relax_after_ms,
                 "relax_action": self.config.relax_action,
                 "rearm_ramp_s": self.config.rearm_ramp_s,
+                "stall_grace": self.config.stall_grace,
             },
             "counters": {
                 "cycles": c.cycles,
@@ -707,6 +720,7 @@ class BodyNode:
                 "queue_dropped": self._commands.dropped,
                 "watchdog_holds": self.wd.holds,
                 "relaxes": self.wd.relaxes,
+                "body_stalls": self.wd.stalls,
                 "svc_calls": c.svc_calls,
                 "svc_bad": c.svc_bad,
                 "svc_refused": c.svc_refused,

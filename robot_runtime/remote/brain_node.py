@@ -16,7 +16,8 @@ two stand-ins:
 Failure detection (the acceptance figure: the brain stops commanding and reports within
 200 ms of the body's death): the body's liveliness token going away wakes the brain at once
 (zenoh notices a killed process in a few ms); a body that stops publishing while its token
-stays (hung, link cut) is noticed after ``state_timeout_s`` (0.15 s) without a STATE; a body
+stays (hung, link cut) is noticed after ``state_timeout_s`` (0.15 s) without a STATE (counted
+from the brain's wake-up when the host stalled the brain itself: ``LinkStats.stalls``); a body
 whose mode leaves ``active``/``rearm`` (hold, relaxed, e-stop, fault, disabled) is reported
 with the mode and the body's words.  Each is a
 :class:`~robot_runtime.errors.CommunicationError` of device ``"body <prefix>"``, which the
@@ -60,6 +61,9 @@ from robot_runtime.transport.link import HEALTH, REALTIME, TELEMETRY, FifoBox, L
 
 FloatArray = NDArray[np.float64]
 
+#: A wait for a STATE that returns this much past its deadline (s) was a stall of the
+#: brain's own process (the host descheduled it), not a silence of the body.
+STALL_S = 0.05
 #: Body modes in which it follows the brain's commands.
 FOLLOWING = ("active", "rearm")
 _MODE_WORDS = {
@@ -136,6 +140,8 @@ class LinkStats:
         commands, telemetry, health: messages published.
         body_lost_s: when the brain noticed the body was gone (``None``: it was not).
         last_command_s: when the brain published its last COMMAND.
+        stalls: waits for a STATE that woke more than :data:`STALL_S` late (the host
+            descheduled the brain): the state timeout restarted at the wake-up.
     """
 
     capacity: int
@@ -156,6 +162,7 @@ class LinkStats:
     health: int = 0
     body_lost_s: float | None = None
     last_command_s: float | None = None
+    stalls: int = 0
 
     def __post_init__(self) -> None:
         self.rtt_ms = np.full(self.capacity, math.nan)
@@ -207,6 +214,7 @@ class LinkStats:
             "health": self.health,
             "body_lost_monotonic_s": self.body_lost_s,
             "last_command_monotonic_s": self.last_command_s,
+            "brain_stalls": self.stalls,
         }
 
 
@@ -226,6 +234,7 @@ class StateFeed:
         self.header: msg.Header | None = None
         self.state: msg.State | None = None
         self.arrival_s = math.nan
+        self.resumed_s = -math.inf
         self.last_rejected: str | None = None
         self.present = False
         self.ever_present = False
@@ -291,20 +300,33 @@ class StateFeed:
         """Wait up to ``timeout_s`` (s) for a STATE newer than the one in hand; ``True`` if
         one came.  Returns early (``False``) when the body's presence goes."""
         deadline = time.monotonic() + timeout_s
+        graced = False
         while True:
             self._queue.ready.clear()
             if self._take():
                 return True
             if self.gone:
                 return False
-            left = deadline - time.monotonic()
+            now = time.monotonic()
+            left = deadline - now
             if left <= 0.0:
-                return False
+                if graced or now - deadline <= STALL_S:
+                    return False
+                # this thread woke far past its deadline: the host stalled it, and the
+                # STATEs sent meanwhile may still be on their way; the count restarts now
+                graced = True
+                self.stats.stalls += 1
+                self.resumed_s = now
+                deadline = now + timeout_s
+                left = timeout_s
             self._queue.ready.wait(left)
 
     def age_s(self) -> float:
-        """Time since the STATE in hand arrived (s; infinite when none came)."""
-        return time.monotonic() - self.arrival_s if math.isfinite(self.arrival_s) else math.inf
+        """Time since the STATE in hand arrived, or since the brain resumed from a stall of
+        its own if that is later (s; infinite when no STATE came)."""
+        if not math.isfinite(self.arrival_s):
+            return math.inf
+        return time.monotonic() - max(self.arrival_s, self.resumed_s)
 
 
 class RemoteSensor:

@@ -17,6 +17,13 @@ the mode into device actions.  Modes (:data:`robot_runtime.transport.messages.MO
   ``hold + a * (cmd - hold)`` with ``a`` rising linearly from 0 (first command after the
   enable) to 1 over ``rearm_ramp_s``; then ``active`` (event ``rearmed``).
 * A hold never resumes by itself when commands come back: only an explicit enable re-arms.
+* The brain's silence is measured over time the body was running to hear it: when the
+  caller reports that its own loop stalled (:meth:`Watchdog.stalled`: the host descheduled
+  it longer than half ``cmd_timeout_ms``), the count restarts at the resume, so a command
+  that was queued behind the stall is not taken for a lost brain (event ``body_stalled``;
+  ``stall_grace = False`` turns this off).  A brain that really went silent is still held at
+  most ``cmd_timeout_ms`` after the body runs again; its presence token going away holds at
+  once, stall or not.
 * In ``relaxed``, ``relax_action`` says what the body does: ``torque_off`` (limp) or
   ``relax`` (torque on, goals following the measured positions: compliant, no stiffness).
 """
@@ -52,6 +59,7 @@ EVENTS = (
     "estop_cleared",
     "fault",
     "sensor_fault",
+    "body_stalled",
 )
 
 
@@ -66,17 +74,24 @@ class WatchdogConfig:
         relax_action: ``"torque_off"`` or ``"relax"`` (see the module docstring).
         rearm_ramp_s: duration of the ramp from the measured positions to the brain's goals
             after an enable (s, > 0).
+        stall_grace: a stall of the body's own loop restarts the command timeout at the
+            resume (see the module docstring); ``False`` counts the stall against the brain.
     """
 
     cmd_timeout_ms: float = 100.0
     relax_after_ms: float = 1000.0
     relax_action: str = "torque_off"
     rearm_ramp_s: float = 1.0
+    stall_grace: bool = True
 
     def __post_init__(self) -> None:
         _check("cmd_timeout_ms", self.cmd_timeout_ms, strict=True)
         _check("relax_after_ms", self.relax_after_ms, strict=False)
         _check("rearm_ramp_s", self.rearm_ramp_s, strict=True)
+        if not isinstance(self.stall_grace, bool):
+            raise ValueError(
+                f"watchdog: stall_grace must be true or false, got {self.stall_grace!r}"
+            )
         if self.relax_action not in RELAX_ACTIONS:
             raise ValueError(
                 f"watchdog: relax_action must be one of {', '.join(RELAX_ACTIONS)}, "
@@ -121,6 +136,7 @@ class Watchdog:
         ignored: commands that arrived while not enabled (``command_ignored``).
         holds: holds entered from a driven mode (``watchdog_hold`` and ``brain_lost``).
         relaxes: holds that became ``relaxed``.
+        stalls: stalls of the body's own loop reported (:meth:`stalled`).
         estop_reason, fault_reason: why the e-stop or the fault was entered (``None``: not).
     """
 
@@ -130,6 +146,7 @@ class Watchdog:
         self.ignored = 0
         self.holds = 0
         self.relaxes = 0
+        self.stalls = 0
         self.estop_reason: str | None = None
         self.fault_reason: str | None = None
         self.brain_present = False
@@ -137,6 +154,7 @@ class Watchdog:
         self._relax_s = config.relax_after_ms * 1e-3
         self._enabled_at = -math.inf
         self._last_cmd = -math.inf
+        self._resumed_at = -math.inf
         self._ramp_start = math.nan
         self._hold_since = math.nan
         self._pending: list[Transition] = []
@@ -245,6 +263,23 @@ class Watchdog:
         else:
             self._event("brain_lost", f"the brain's presence token went away ({self.mode})", now)
 
+    def stalled(self, now: float, gap_s: float) -> None:
+        """The caller's own loop did not run for ``gap_s`` (s) before ``now``: with
+        ``stall_grace``, a driven body counts the brain's silence from ``now``."""
+        self.stalls += 1
+        if self.mode not in DRIVEN:
+            return
+        if self.config.stall_grace:
+            self._resumed_at = now
+            words = "the command timeout restarts now"
+        else:
+            words = "counted against the brain (stall_grace off)"
+        self._event(
+            "body_stalled",
+            f"the body's loop did not run for {gap_s * 1e3:.0f} ms (host stall): {words}",
+            now,
+        )
+
     def fault(self, now: float, reason: str) -> None:
         """A servo-bus fault: torque off, ``fault`` until an enable recovers the devices."""
         if self.mode == FAULT:
@@ -275,9 +310,14 @@ class Watchdog:
         list is reused by the next call: read it before)."""
         mode = self.mode
         if mode in DRIVEN:
-            ref = max(self._last_cmd, self._enabled_at)
+            ref = max(self._last_cmd, self._enabled_at, self._resumed_at)
             if now - ref > self._timeout_s:
-                what = "since the enable" if self._last_cmd < self._enabled_at else ""
+                if ref == self._resumed_at > self._last_cmd:
+                    what = "since the body resumed from a stall"
+                elif self._last_cmd < self._enabled_at:
+                    what = "since the enable"
+                else:
+                    what = ""
                 self._hold(
                     now,
                     "watchdog_hold",
