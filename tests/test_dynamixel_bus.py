@@ -398,6 +398,38 @@ def test_dropped_and_late_replies_are_retried(rig: tuple[DynamixelEmulator, Dyna
     assert bus.stats.timeouts >= 2
 
 
+def test_a_host_stall_in_a_wait_is_not_a_missing_reply(
+    description: RobotDescription, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    emu = make_emulator(description)
+    bus = make_bus(emu, description, retries=0)
+    try:
+        bus.configure()
+        read = bus._port_read
+        stalls: list[float] = []
+
+        def stalled_read(port: object, size: int) -> bytes:
+            if stalls:
+                time.sleep(bus.timeout_s + stalls.pop())
+                return b""  # the replies are in the pty, the thread has not looked yet
+            return read(port, size)
+
+        monkeypatch.setattr(bus, "_port_read", stalled_read)
+        stalls.append(0.15)  # the next wait's thread is descheduled 150 ms past its deadline
+        js = bus.read()  # no retry left: only the grace can save it
+        assert np.all(np.isfinite(js.position_rad))
+        assert bus.stats.host_stalls == 1 and bus.stats.retries == 0
+        # a servo that is really silent is still named after that one grace
+        emu.silence()
+        stalls.append(0.15)
+        with pytest.raises(CommunicationError, match=r"id 1 \(joint J1\)"):
+            bus.read()
+        assert bus.stats.host_stalls == 2
+    finally:
+        bus.close()
+        emu.close()
+
+
 def test_silent_bus_is_a_named_error_then_recovers(
     rig: tuple[DynamixelEmulator, DynamixelBus],
 ) -> None:

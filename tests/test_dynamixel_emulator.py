@@ -75,9 +75,11 @@ class Raw:
     def close(self) -> None:
         self.ser.close()
 
-    def ask(self, packet: bytes, n: int = 1, timeout_s: float = 0.1) -> list[StatusPacket]:
+    def ask(self, packet: bytes, n: int = 1, timeout_s: float = 1.0) -> list[StatusPacket]:
         """Send ``packet``; the first ``n`` status packets back (fewer on timeout); corrupted
-        ones are refused, counted in :attr:`refused`, and count towards ``n``."""
+        ones are refused, counted in :attr:`refused`, and count towards ``n``.  The timeout
+        is long (a stall of the shared host is not a missing reply): it is only waited out
+        when fewer than ``n`` replies come."""
         self.refused = 0
         self.ser.reset_input_buffer()
         self.ser.write(packet)

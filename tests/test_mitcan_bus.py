@@ -325,7 +325,7 @@ def test_close_says_when_torque_off_is_not_confirmed(rig: Rig) -> None:
 def test_corrupted_replies_are_discarded_and_retried(
     small14_model: mujoco.MjModel, small14: RobotDescription
 ) -> None:
-    rig = Rig(small14_model, small14, retries=4, reply_timeout_ms=10.0)
+    rig = Rig(small14_model, small14, retries=4, reply_timeout_ms=30.0)
     rig.emu.set_fault_rates(corrupt=0.1)  # seeded: the same frames are corrupted every run
     rig.bus.configure()
     rig.bus.activate()
@@ -355,6 +355,41 @@ def test_dropped_and_late_replies_are_retried(rig: Rig) -> None:
     assert rig.emu.stats.late > 0 and rig.emu.stats.dropped > 0
     assert state(rig.bus) is Lifecycle.ACTIVE
     rig.emu.set_fault_rates()
+
+
+def test_a_host_stall_in_a_wait_is_not_a_silent_actuator(
+    small14_model: mujoco.MjModel, small14: RobotDescription, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rig = Rig(small14_model, small14, retries=0, reply_timeout_ms=10.0)
+    try:
+        rig.bus.configure()
+        rig.bus.activate()
+        goal = rig.bus.read().position_rad.copy()
+        can_bus = rig.bus._bus
+        assert can_bus is not None
+        recv = can_bus.recv
+        stalls = [0.15]  # the next wait's thread is descheduled 150 ms past its timeout
+
+        def stalled_recv(timeout: float | None = None) -> object:
+            if stalls and timeout:
+                time.sleep(timeout + stalls.pop())
+                return None  # the replies are queued, the thread has not looked yet
+            return recv(timeout)
+
+        monkeypatch.setattr(can_bus, "recv", stalled_recv)
+        sent = rig.bus.write(goal)  # no retry left: only the grace can save it
+        np.testing.assert_allclose(sent, goal, atol=LSB)
+        assert rig.bus.stats.host_stalls == 1 and rig.bus.stats.retries == 0
+        # an actuator that is really silent is still named after that one grace
+        rig.emu.set_missing("J5")
+        stalls.append(0.15)
+        with pytest.raises(CommunicationError, match=r"J5"):
+            rig.bus.write(goal)
+        assert rig.bus.stats.host_stalls == 2
+        rig.emu.set_missing("J5", False)
+        rig.bus.recover()
+    finally:
+        rig.close()
 
 
 def test_replies_left_over_are_discarded_as_stale(rig: Rig) -> None:

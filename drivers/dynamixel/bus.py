@@ -22,12 +22,14 @@ CommunicationError`.  A latched hardware error raises
 :meth:`recover`.  Messages name the port, the servo id and the joint.
 
 Real-time: :meth:`read` and :meth:`write` allocate only small per-cycle objects (the packets
-and the values of the reply); they block for the wire time plus at most
-``(retries + 1) * timeout``.  The cycle's own packets and reply layout are built once; a clean
-reply is checked and unpacked whole (:class:`~drivers.dynamixel.codec.SyncReplyLayout`) and
-converted for all joints at once with numpy; on a plain POSIX port the cycle's writes and
-reads go straight to the descriptor (pyserial's ``write`` waits in a ``select`` after every
-write, tens of µs on a pty), falling back to pyserial when a write is only partly taken.
+and the values of the reply); they block for the wire time plus at most ``(retries + 1) *
+timeout`` (one timeout more when the host stalls this thread past a deadline by over
+:data:`HOST_STALL_S`: the servos get that time back). The cycle's own packets and reply layout
+are built once; a clean reply is checked and unpacked whole
+(:class:`~drivers.dynamixel.codec.SyncReplyLayout`) and converted for all joints at once with
+numpy; on a plain POSIX port the cycle's writes and reads go straight to the descriptor
+(pyserial's ``write`` waits in a ``select`` after every write, tens of µs on a pty), falling
+back to pyserial when a write is only partly taken.
 """
 
 from __future__ import annotations
@@ -98,6 +100,10 @@ ADDR_PRESENT_POSITION = _REFERENCE.item("present_position").address
 WRITE_TIMEOUT_S = 0.1
 #: Longest single blocking read on the port (s); transactions loop to their deadline.
 READ_SLICE_S = 0.002
+#: A wait for replies looked at more than this long (s) after its deadline was cut short by
+#: the host, not by the servos (a read slice ends within READ_SLICE_S of it): it gets one
+#: more timeout (``BusStats.host_stalls``).
+HOST_STALL_S = 0.02
 #: How far (pulses) a joint may sit outside its range and still be activated (clamped).
 ACTIVATE_SLACK_TICKS = 2
 #: Operating modes in which Goal Position is honoured (position, extended, current-based).
@@ -143,6 +149,9 @@ class BusStats:
     status_errors: int = 0
     polls: int = 0
     poll_failures: int = 0
+    #: waits looked at more than HOST_STALL_S past their deadline (the host stalled this
+    #: thread), each given one more timeout before the reply was called missing
+    host_stalls: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -1112,6 +1121,7 @@ class DynamixelBus(ServoBus):
                 + self.timeout_s
             )
             raw = bytearray()
+            graced = False
             fast = True  # until something unusual arrives: whole replies, split without a copy
             while pending:
                 chunk = self._port_read(
@@ -1139,7 +1149,16 @@ class DynamixelBus(ServoBus):
                 if chunk:
                     stream.feed(chunk)
                     self._drain(stream, pending, data_len, got, reasons)
-                if pending and time.perf_counter() > deadline:
+                if pending and (now := time.perf_counter()) > deadline:
+                    # a read blocks up to one slice (pyserial's read: the port timeout)
+                    block = self._read_slice_s if self._fd is not None else self.timeout_s
+                    if not graced and now - deadline > HOST_STALL_S + block:
+                        # this thread ran far past its deadline: the host stalled it, and
+                        # the replies may be queued behind the stall; one more timeout
+                        graced = True
+                        self.stats.host_stalls += 1
+                        deadline = now + self.timeout_s
+                        continue
                     if fast and raw:
                         stream.feed(raw)
                         self._drain(stream, pending, data_len, got, reasons)

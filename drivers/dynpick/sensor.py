@@ -11,6 +11,10 @@ on the port: it converts that record, ``(raw - 8192) / sensitivity`` (N, N·m, s
 and returns it with its stamp.  When the sensor stops answering, the stamp stops advancing;
 once no valid record has come for ``stale_timeout_s`` the read raises
 :class:`~robot_runtime.errors.CommunicationError`, as it does at once when the port fails.
+A silence counts only while the poller runs: when it has not finished a poll for
+:data:`HOST_STALL_S` beyond one poll's longest time (the host descheduled it), the read keeps
+the newest record, its stamp unchanged, for up to a second ``stale_timeout_s``
+(``stalls_forgiven`` counts such reads).
 
 Tare is host-side (HAL :meth:`~ForceTorqueSensor.tare`); :meth:`DynPickSensor.reset_device_offset`
 zeroes the sensor's own offset (``O``, sent three times), which changes the raw readings too.
@@ -34,6 +38,9 @@ from robot_runtime.errors import CommunicationError, HalError
 from robot_runtime.hal import ForceTorqueSensor, Lifecycle, Wrench
 
 _PORT_ERRORS = (serial.SerialException, OSError, ValueError, termios.error)
+#: A poller that has not finished a poll for this long beyond its longest poll (s) was
+#: stalled by the host: its silence is not the sensor's.
+HOST_STALL_S = 0.02
 
 
 class DynPickSensor(ForceTorqueSensor):
@@ -109,6 +116,8 @@ class DynPickSensor(ForceTorqueSensor):
         self._raw6 = np.full(6, math.nan)
         self._si6 = np.zeros(6)
         self._poll_t0 = math.nan
+        self._looked = math.nan  # when the poller last finished a poll (monotonic s)
+        self.stalls_forgiven = 0
 
     # ------------------------------------------------------------------ beyond the HAL
 
@@ -169,7 +178,7 @@ class DynPickSensor(ForceTorqueSensor):
             raise CommunicationError(self.name, error)
         since = self._poll_t0 if math.isnan(stamp) else stamp
         age_ms = (now - since) * 1e3
-        if age_ms > self.stale_timeout_s * 1e3:
+        if age_ms > self.stale_timeout_s * 1e3 and not self._poller_stalled(now, age_ms):
             when = (
                 f"since polling started {age_ms:.0f} ms ago"
                 if math.isnan(stamp)
@@ -265,6 +274,17 @@ class DynPickSensor(ForceTorqueSensor):
             "the wiring and the power",
         )
 
+    def _poller_stalled(self, now: float, age_ms: float) -> bool:
+        """The poller has not finished a poll lately (a host stall), and the silence is
+        within twice the stale timeout: not yet the sensor's fault."""
+        if age_ms > 2.0 * self.stale_timeout_s * 1e3:
+            return False
+        longest = self.reply_timeout_s + self.poll_period_s
+        if not now - self._looked > longest + HOST_STALL_S:  # NaN: never polled
+            return False
+        self.stalls_forgiven += 1
+        return True
+
     # ------------------------------------------------------------------ the poller thread
 
     def _start_poller(self, ser: Any) -> None:
@@ -276,6 +296,7 @@ class DynPickSensor(ForceTorqueSensor):
         self._first.clear()
         self._stop.clear()
         self._poll_t0 = time.monotonic()
+        self._looked = math.nan
         self._thread = threading.Thread(
             target=self._poller, args=(ser,), name=f"dynpick-poller {self.port}", daemon=True
         )
@@ -311,8 +332,9 @@ class DynPickSensor(ForceTorqueSensor):
                     self._error = f"port {self.port} failed: {exc} (adapter unplugged?)"
                 self._first.set()
                 return
+            now = time.monotonic()
+            self._looked = now
             if records:
-                now = time.monotonic()
                 with self._lock:
                     self._counts[:] = records[-1].counts
                     self._stamp = now

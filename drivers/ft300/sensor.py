@@ -12,6 +12,10 @@ blocks on the port: it converts the newest frame (N, N·m, sensor frame) and ret
 that stamp.  When the stream stops, the stamp stops advancing (the loop sees it); once no
 valid frame has come for ``stale_timeout_s`` the read raises
 :class:`~robot_runtime.errors.CommunicationError`, as it does at once when the port fails.
+A silence counts only while the reader thread runs: when it has not looked at the port for
+:data:`HOST_STALL_S` beyond its read timeout (the host descheduled it, the frames are waiting
+in the port), the read keeps the newest frame, its stamp unchanged, for up to a second
+``stale_timeout_s`` (``stalls_forgiven`` counts such reads).
 
 :meth:`close` stops the reader thread, sends the stop sequence (the sensor is back in Modbus
 mode for the next bring-up) and closes the port.  :meth:`recover` does the whole bring-up
@@ -44,6 +48,11 @@ _PORT_ERRORS = (serial.SerialException, OSError, ValueError, termios.error)
 #: How long to listen for stream frames when the echo of the start was lost, s (the stream
 #: sends a frame every 10 ms).
 STREAM_CONFIRM_S = 0.06
+#: The reader's blocking read on the port (s): it looks at least this often while it runs.
+READER_TIMEOUT_S = 0.02
+#: A reader that has not looked at the port for this long beyond READER_TIMEOUT_S (s) was
+#: stalled by the host: its silence is not the sensor's.
+HOST_STALL_S = 0.02
 
 
 class Ft300Sensor(ForceTorqueSensor):
@@ -120,6 +129,8 @@ class Ft300Sensor(ForceTorqueSensor):
         self._raw6 = np.full(6, math.nan)
         self._si6 = np.zeros(6)
         self._stream_t0 = math.nan
+        self._looked = math.nan  # when the reader last came back from the port (monotonic s)
+        self.stalls_forgiven = 0
 
     # ------------------------------------------------------------------ beyond the HAL
 
@@ -163,7 +174,7 @@ class Ft300Sensor(ForceTorqueSensor):
             raise CommunicationError(self.name, error)
         since = self._stream_t0 if math.isnan(stamp) else stamp
         age_ms = (now - since) * 1e3
-        if age_ms > self.stale_timeout_s * 1e3:
+        if age_ms > self.stale_timeout_s * 1e3 and not self._reader_stalled(now, age_ms):
             when = (
                 f"since the stream was started {age_ms:.0f} ms ago"
                 if math.isnan(stamp)
@@ -181,6 +192,16 @@ class Ft300Sensor(ForceTorqueSensor):
         out.force_n[:] = self._si6[:3]
         out.torque_nm[:] = self._si6[3:]
         out.stamp_s = stamp
+
+    def _reader_stalled(self, now: float, age_ms: float) -> bool:
+        """The reader thread has not looked at the port lately (a host stall), and the
+        silence is within twice the stale timeout: not yet the sensor's fault."""
+        if age_ms > 2.0 * self.stale_timeout_s * 1e3:
+            return False
+        if not now - self._looked > READER_TIMEOUT_S + HOST_STALL_S:  # NaN: never looked
+            return False
+        self.stalls_forgiven += 1
+        return True
 
     # ------------------------------------------------------------------ bring-up
 
@@ -419,7 +440,8 @@ class Ft300Sensor(ForceTorqueSensor):
         self._first.clear()
         self._stop.clear()
         self._stream_t0 = time.monotonic()
-        ser.timeout = 0.02
+        self._looked = math.nan
+        ser.timeout = READER_TIMEOUT_S
         self._thread = threading.Thread(
             target=self._reader, args=(ser,), name=f"ft300-reader {self.port}", daemon=True
         )
@@ -435,9 +457,10 @@ class Ft300Sensor(ForceTorqueSensor):
                     self._error = f"port {self.port} failed: {exc} (adapter unplugged?)"
                 self._first.set()
                 return
+            now = time.monotonic()
+            self._looked = now
             if not chunk:
                 continue
-            now = time.monotonic()
             with self._lock:
                 frames = parser.feed(chunk)
                 if frames:

@@ -8,7 +8,10 @@ Transactions.  Every operation sends one frame per actuator and collects one rep
 actuator, matched by the id in byte 0 (never by arbitration id).  Replies still missing after
 ``reply_timeout_ms`` are asked for again by re-sending their frames, at most ``retries``
 times; then :class:`~robot_runtime.errors.CommunicationError` names the channel, the CAN ids
-and the joints that stayed silent.  Frames that are not valid replies (wrong length, unknown
+and the joints that stayed silent.  The timeout is the actuators' time, not the host's: a
+wait this thread looks at more than :data:`HOST_STALL_S` past its deadline (the host
+descheduled it) waits one more ``reply_timeout_ms`` before anything is resent.  Frames that
+are not valid replies (wrong length, unknown
 id, unknown error code, extended/remote/error frames) are discarded and counted
 (:attr:`MitCanBus.stats`): a corrupted reply costs a retry, never a wrong value.  Replies left
 over from an earlier transaction are discarded before the next one starts.
@@ -58,6 +61,9 @@ from robot_runtime.hal import FloatArray, JointStates, Lifecycle, ServoBus
 
 #: Exceptions of python-can and of the serial port under it that mean the interface failed.
 _LINK_ERRORS = (can.CanError, OSError)
+#: A wait for replies looked at more than this long (s) after its deadline was cut short by
+#: the host, not by the actuators: it gets one more reply timeout (``host_stalls``).
+HOST_STALL_S = 0.02
 
 
 @dataclass(slots=True)
@@ -72,6 +78,9 @@ class MitCanStats:
         stale: replies left over from an earlier transaction (discarded).
         foreign: frames that are not replies (extended, remote, error frames, other ids).
         last_corrupted: why the last corrupted frame was refused.
+        host_stalls: waits for replies that this thread checked more than
+            :data:`HOST_STALL_S` past their deadline (the host descheduled it): each was
+            given one more reply timeout before the actuators were called silent.
     """
 
     frames_sent: int = 0
@@ -81,6 +90,7 @@ class MitCanStats:
     stale: int = 0
     foreign: int = 0
     last_corrupted: str = ""
+    host_stalls: int = 0
 
 
 def _identity_calibration(joint: str, can_id: int, p_max: float) -> JointCalibration:
@@ -367,10 +377,19 @@ class MitCanBus(ServoBus):
             except _LINK_ERRORS as exc:
                 raise self._link_error(what, exc) from exc
             deadline = time.monotonic() + timeout_s
+            graced = False
             while pending:
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                left = deadline - now
                 if left <= 0.0:
-                    break
+                    if graced or -left <= HOST_STALL_S:
+                        break
+                    # this thread ran far past its deadline: the host stalled it (and the
+                    # replies may be queued behind the stall); one more wait, nothing resent
+                    graced = True
+                    stats.host_stalls += 1
+                    deadline = now + timeout_s
+                    left = timeout_s
                 try:
                     msg = bus.recv(left)
                 except ValueError as exc:  # an adapter line that is not a frame
@@ -380,7 +399,7 @@ class MitCanBus(ServoBus):
                 except _LINK_ERRORS as exc:
                     raise self._link_error(what, exc) from exc
                 if msg is None:
-                    break
+                    continue  # the wait ran out: the deadline is looked at again
                 i = self._accept(msg)
                 if i >= 0 and not answered[i]:
                     answered[i] = True
