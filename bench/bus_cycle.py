@@ -14,11 +14,14 @@ The driver's CPU time per cycle is the calling thread's (``time.thread_time``), 
 out the emulator's thread.  Medians are reported: the machines these run on are shared and
 their speed swings.
 
-The emulator serves the pty from a thread of this process, so the driver and the emulator
-share one interpreter lock: only one of them runs Python at a time, and every hand-off is a
-thread wake-up.  By default the process is pinned to one CPU while it measures (hand-offs on
-one core skip the cross-core wake-up; with the lock there is no parallelism to lose), as a
-real-time host would pin its bus thread; ``--no-pin`` measures without.
+Three placements of the emulator are measured.  In a thread of this process, the driver and
+the emulator share one interpreter lock: only one of them runs Python at a time, and every
+hand-off is a thread wake-up.  In a child process on the other CPU, as the servos are their
+own hardware, every hand-off crosses CPUs: on these virtual machines a pty round trip
+between CPUs takes about 110 µs, against about 20 µs on one CPU.  In a child process on this
+process's CPU: no shared lock and no cross-CPU wake-up.  By default this process is pinned
+to one CPU while it measures, as a real-time host would pin its bus thread; ``--no-pin``
+measures without.
 
 The MIT CAN half (14 actuators at 1 Mbit/s) is ``bench/bus_cycle_can.py``, run by
 :func:`main` after the Dynamixel figures (``--no-can`` skips it).
@@ -51,6 +54,21 @@ from sim_backend.world import SimWorld
 
 ROBOT = "small14"
 TARGET_RATIO = 0.9
+#: Where the emulator runs: (own process, on this process's CPU, heading).
+PLACEMENTS = (
+    (
+        True,
+        False,
+        "emulator in its own process (on the other CPU), as the servos are their own hardware:",
+    ),
+    (
+        True,
+        True,
+        "emulator in its own process on this process's CPU (no shared interpreter lock, no "
+        "cross-CPU wake-up):",
+    ),
+    (False, False, "emulator in a thread of this process (one interpreter lock for both):"),
+)
 
 
 def readme_limit_s(baud: int, n: int = 14) -> float:
@@ -85,9 +103,11 @@ def dynamixel_cycle(
     fast_read: bool = False,
     pacing: bool = True,
     separate_process: bool = False,
+    same_cpu: bool = False,
 ) -> dict[str, float]:
     """Measure ``cycles`` full 14-servo bus cycles at ``baud`` against the emulator, served
-    from a thread of this process or (``separate_process``) from a child process.
+    from a thread of this process or (``separate_process``) from a child process, on a CPU
+    of its own or (``same_cpu``) on this process's CPU.
 
     Returns a dict of: ``baud``, ``servos``, ``cycles``, ``limit_ms`` (wire-time limit of one
     cycle), ``cycle_ms`` (median measured), ``cycle_mean_ms``, ``cycle_p90_ms``, ``rate_hz``
@@ -100,7 +120,7 @@ def dynamixel_cycle(
     emulator: DynamixelEmulator | None = None
     child: subprocess.Popen[str] | None = None
     if separate_process:
-        child, port = _start_child(baud, pacing)
+        child, port = _start_child(baud, pacing, same_cpu)
     else:
         world = SimWorld(build_model(description), keyframe="home")
         emulator = DynamixelEmulator(
@@ -161,11 +181,15 @@ def dynamixel_cycle(
             _stop_child(child)
 
 
-def _start_child(baud: int, pacing: bool) -> tuple[subprocess.Popen[str], str]:
+def _start_child(
+    baud: int, pacing: bool, same_cpu: bool = False
+) -> tuple[subprocess.Popen[str], str]:
     """The emulator in a child process (:func:`serve`); returns it and its pty path."""
     argv = [sys.executable, os.path.abspath(__file__), "--serve", str(baud)]
     if not pacing:
         argv.append("--no-pacing")
+    if same_cpu:
+        argv.append("--same-cpu")
     child = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     assert child.stdout is not None
     line = child.stdout.readline().strip()
@@ -186,10 +210,11 @@ def _stop_child(child: subprocess.Popen[str]) -> None:
         child.wait(5)
 
 
-def serve(baud: int, pacing: bool) -> int:
+def serve(baud: int, pacing: bool, same_cpu: bool = False) -> int:
     """The child's side: serve the 14 emulated servos on a pty until stdin closes, on a CPU of
-    its own where there are two (the parent pins itself to another)."""
-    if hasattr(os, "sched_setaffinity"):
+    its own where there are two (the parent pins itself to the last), or (``same_cpu``) on
+    the CPU the parent is pinned to (it inherits the parent's affinity)."""
+    if hasattr(os, "sched_setaffinity") and not same_cpu:
         cpus = sorted(os.sched_getaffinity(0))
         if len(cpus) > 1:
             os.sched_setaffinity(0, {cpus[0]})
@@ -234,9 +259,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-can", action="store_true", help="skip the MIT CAN half")
     parser.add_argument("--serve", type=int, metavar="BAUD", help=argparse.SUPPRESS)
     parser.add_argument("--no-pacing", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--same-cpu", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.serve is not None:
-        return serve(args.serve, not args.no_pacing)
+        return serve(args.serve, not args.no_pacing, args.same_cpu)
     print(
         f"README 5 cross-check: 14 x 4-byte sync read + sync write at 1 Mbaud = "
         f"{readme_limit_s(1_000_000) * 1e3:.2f} ms (README: 3.22 ms)"
@@ -247,19 +273,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     with pinned(not args.no_pin) as cpu:
         print("pinned to CPU", cpu if cpu is not None else "(none)")
-        for separate in (True, False):
-            print(
-                "emulator in its own process (on the other CPU), as the servos are their own "
-                "hardware:"
-                if separate
-                else "emulator in a thread of this process (one interpreter lock for both):"
-            )
+        for separate, same_cpu, title in PLACEMENTS:
+            print(title)
             for baud in (1_000_000, 4_000_000):
                 for fast in (False, True) if args.fast_read else (False,):
                     kw: dict[str, object] = {
                         "cycles": args.cycles,
                         "fast_read": fast,
                         "separate_process": separate,
+                        "same_cpu": same_cpu,
                     }
                     paced = best_of(args.repeat, baud, **kw)
                     software = best_of(args.repeat, baud, pacing=False, **kw)

@@ -546,3 +546,6 @@ def test_bench_cycle_is_never_faster_than_the_wire() -> None:
     assert r["limit_ms"] == pytest.approx((28 + 14 * 21 + 84) * 10 / BAUD * 1e3)
     assert r["cycle_ms"] >= 0.999 * r["limit_ms"]  # the emulator paces at the wire rate
     assert 0.0 < r["ratio"] <= 1.001 and r["cpu_us"] > 0.0
+    # the emulator in a child process on this process's CPU paces the same wire
+    r = bench.dynamixel_cycle(BAUD, cycles=30, warmup=5, separate_process=True, same_cpu=True)
+    assert r["cycle_ms"] >= 0.999 * r["limit_ms"] and r["retries"] >= 0.0
