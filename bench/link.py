@@ -68,6 +68,10 @@ Measurements, rows of two tables:
     miss or more);
   - not in all, for reading: STATEs (while the brain commanded) that no COMMAND answered: the
     brain took two at once and answered the newer (latest wins), i.e. it was a cycle behind.
+  - the peer, measured in the same run for reading: a process of its own that does nothing
+    but keep a 200 Hz deadline, paced as the body paces its cycles, beside the body, the
+    brain and this observer; its intervals over 1.5 periods are the machine's floor under
+    the body's late cycles (descheduling the code cannot prevent).
 
 The machine is shared and noisy: compare rows measured in one run.  With defaults the whole
 bench takes about 90 s.
@@ -90,6 +94,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -141,6 +146,36 @@ class Row:
     label: str
     rtt_s: NDArray[np.float64]
     lost: int = 0
+
+
+def bare_timer(seconds: float, period_s: float) -> dict[str, float]:
+    """A loop that does nothing but keep a ``period_s`` deadline for ``seconds`` (s), paced
+    as the body node paces its cycles (deadline += period, a wait for the rest, a late
+    deadline moved on): its intervals between cycle starts, and how many exceed
+    :data:`LATE_FACTOR` periods.  Run as a process of its own beside the body and the
+    brain, it is the machine's floor under the body's late cycles."""
+    stop = threading.Event()
+    late = n = 0
+    longest = 0.0
+    deadline = last = time.perf_counter()
+    end = last + seconds
+    while True:
+        deadline += period_s
+        now = time.perf_counter()
+        if now >= end:
+            break
+        if now < deadline:
+            stop.wait(deadline - now)
+            now = time.perf_counter()
+        elif now > deadline + period_s:
+            deadline = now
+        gap = now - last
+        last = now
+        n += 1
+        longest = max(longest, gap)
+        if gap > LATE_FACTOR * period_s:
+            late += 1
+    return {"intervals": float(n), "late": float(late), "longest_ms": longest * 1e3}
 
 
 def _free_port() -> int:
@@ -292,6 +327,7 @@ class BrainRun:
     brain_words: str
     brain_cpu_s: float
     body_cpu_s: float
+    timer: dict[str, float]
 
 
 def _stop_proc(proc: subprocess.Popen[bytes], what: str) -> int | None:
@@ -344,6 +380,7 @@ def run_body_and_brain(scenario: str, duration_s: float, cmd_timeout_ms: float) 
     status: int | None = None
     words = ""
     cpu0 = cpu1 = math.nan
+    timer_figures: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="bench-link-") as out:
         body_argv = [
             sys.executable, "-m", "robot_runtime", "body",
@@ -368,8 +405,19 @@ def run_body_and_brain(scenario: str, duration_s: float, cmd_timeout_ms: float) 
                     "--scenario", scenario, "--duration", repr(duration_s),
                     "--enable", "--out", out, "--no-plots", "--quiet",
                 ]  # fmt: skip
+                timer = subprocess.Popen(
+                    [sys.executable, os.path.abspath(__file__), "--timer", repr(duration_s),
+                     "--period", repr(1.0 / rate)],
+                    stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True,
+                )  # fmt: skip
                 cpu0 = _children_cpu_s()
                 status, words = _run_brain_process(brain_argv, duration_s + BRAIN_SLACK_S)
+                try:
+                    timer_out, _ = timer.communicate(timeout=BRAIN_SLACK_S)
+                    timer_figures = json.loads(timer_out)
+                except (subprocess.TimeoutExpired, ValueError):
+                    _stop_proc(timer, "timer process")  # type: ignore[arg-type]
+                    timer_figures = {}
                 cpu1 = _children_cpu_s()
                 time.sleep(2 * HEALTH_PERIOD_S)  # one more HEALTH of the body
         finally:
@@ -396,6 +444,7 @@ def run_body_and_brain(scenario: str, duration_s: float, cmd_timeout_ms: float) 
         words,
         cpu1 - cpu0,
         cpu2 - cpu1,
+        timer_figures,
     )
 
 
@@ -535,6 +584,8 @@ def analyse(run: BrainRun, warmup: int) -> BrainFigures:
         Miss("all: body late + brain late + brain no fresh STATE", late + brain_late + stale,
              n_cycles),
         Miss("(not in all) STATEs no COMMAND answered", unanswered, len(seqs_in)),
+        Miss(f"(peer, same run) bare timer process: cycles > {LATE_FACTOR:g} x period",
+             int(run.timer.get("late", 0)), int(run.timer.get("intervals", 0))),
     ]  # fmt: skip
     tick = run.tick_us
     tick_ms = (
@@ -565,6 +616,9 @@ def analyse(run: BrainRun, warmup: int) -> BrainFigures:
         f"({DEFAULT_CMD_TIMEOUT_MS:g} ms: it would have held the robot and ended the loop): "
         f"{would_hold}; longest {_fmt(gaps_here.max() * 1e3 if gaps_here.size else math.nan, 1)} "
         f"ms",
+        f"peer (bare timer process, same run): {int(run.timer.get('late', 0))} of "
+        f"{int(run.timer.get('intervals', 0))} intervals late, longest "
+        f"{_fmt(run.timer.get('longest_ms'), 1)} ms",
         f"here: {len(run.states)} STATEs, {lost_here} missing while commanded; "
         f"COMMANDs unmatched {unmatched}, bad payloads {bad}",
     ]
@@ -692,9 +746,14 @@ def main() -> None:
     parser.add_argument("--scenario", default="stand", help="the body's and brain's scenario")
     parser.add_argument("--echo", metavar="ENDPOINT", help=argparse.SUPPRESS)  # the child
     parser.add_argument("--prefix", help=argparse.SUPPRESS)
+    parser.add_argument("--timer", type=float, help=argparse.SUPPRESS)  # the peer child
+    parser.add_argument("--period", type=float, default=0.005, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo is not None:
         _echo(args.echo, args.prefix)
+        return
+    if args.timer is not None:
+        print(json.dumps(bare_timer(args.timer, args.period)))
         return
     if args.count < 1 or args.warmup < 0 or not args.split_seconds > 0:
         parser.error("--count must be >= 1, --warmup >= 0, --split-seconds > 0")

@@ -139,7 +139,7 @@ class SafetyStage:
                 changed.
         """
         last = self.last_sent
-        if not np.all(np.isfinite(last)):
+        if not np.isfinite(last).all():
             raise RuntimeError("safety stage used before resync() with measured positions")
         if not (math.isfinite(dt) and dt >= 0.0):
             # A negative dt would invert the step window (every joint pushed down by |v dt|),
@@ -149,13 +149,16 @@ class SafetyStage:
         self._check_shape(requested, "requested goals")
         self.requested[:] = requested
         sent = self._sent
-        if not np.all(np.isfinite(self.requested)):
+        if not np.isfinite(self.requested).all():
             self.counters.refused_nonfinite += 1
             sent[:] = last
             self.limited_last_tick = True
             return sent
+        # np.maximum/np.minimum, not np.clip: the same values (every bound pair is ordered,
+        # nothing is NaN here) at a fraction of np.clip's per-call cost
         lim = self.limits
-        np.clip(self.requested, lim.lower_rad, lim.upper_rad, out=sent)
+        np.maximum(self.requested, lim.lower_rad, out=sent)
+        np.minimum(sent, lim.upper_rad, out=sent)
         n_limit = int(np.count_nonzero(sent != self.requested))
         step, lo, hi = self._tmp, self._lo, self._hi
         np.multiply(lim.max_velocity_radps, dt, out=step)
@@ -163,7 +166,8 @@ class SafetyStage:
         np.subtract(last, step, out=lo)
         np.add(last, step, out=hi)
         n_step = int(np.count_nonzero(sent < lo) + np.count_nonzero(sent > hi))
-        np.clip(sent, lo, hi, out=sent)
+        np.maximum(sent, lo, out=sent)
+        np.minimum(sent, hi, out=sent)
         self.counters.clamped_limit += n_limit
         self.counters.clamped_step += n_step
         self.limited_last_tick = bool(n_limit or n_step)
