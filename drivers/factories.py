@@ -43,15 +43,22 @@ def open_mitcan_bus(
     config: ServoBusConfig, description: RobotDescription, calibration: RobotCalibration | None
 ) -> ServoBus:
     """MIT-protocol actuators on a python-can ``config.interface``/``config.channel``; CAN ids
-    from the calibration, else from the description's ``servo_id``."""
+    from the calibration, else from the description's ``servo_id``; ranges and gains from
+    ``config.mit`` (the hardware file).
+
+    Raises:
+        ConfigError: the hardware file names a joint that is not on the bus, or a gain
+            outside its actuator's range.
+    """
     from drivers.mitcan.bus import MitCanBus
-    from drivers.mitcan.config import MitCanConfig
+    from drivers.mitcan.config import MitBusSettings
 
     if calibration is not None:
         ids = {j.joint: j.servo_id for j in calibration.joints}
     else:
         ids = {j.name: j.servo_id for j in description.joints if j.servo_id is not None}
-    cfg = MitCanConfig.for_joints(
+    settings = config.mit or MitBusSettings()
+    cfg = settings.config(
         config.interface,
         config.channel,
         ids,

@@ -162,6 +162,12 @@ def _parser() -> argparse.ArgumentParser:
     rate.add_argument("--baud", type=int, default=1_000_000, help="Dynamixel baud rate")
     rate.add_argument("--all-bauds", action="store_true", help="try every Dynamixel baud rate")
     scan.add_argument("--ids", default="1-32", help="ids to probe, e.g. 1-14 (MIT CAN)")
+    scan.add_argument(
+        "--model",
+        default="AK80-9",
+        help="MIT CAN: the actuators' firmware ranges, to decode the replies (a preset of "
+        "drivers/mitcan/config.py; default AK80-9)",
+    )
 
     doc = sub.add_parser(
         "bus-doctor",
@@ -571,11 +577,17 @@ def _cmd_scan(args: argparse.Namespace) -> int:
         raise ConfigError(
             "--can", "", args.can, "expected INTERFACE:CHANNEL, e.g. slcan:/dev/ttyACM0"
         )
-    answers = probe(interface, channel, _id_range(args.ids))
+    from drivers.mitcan.config import PRESETS
+
+    if args.model not in PRESETS:
+        raise ConfigError(
+            "--model", "", args.model, f"unknown MIT model; known: {', '.join(PRESETS)}"
+        )
+    answers = probe(interface, channel, _id_range(args.ids), ranges=PRESETS[args.model])
     if not answers:
         print(f"no MIT actuator answered on {interface}:{channel}")
         return EXIT_FAULT
-    print(f"{'id':>4} {'position rad':>12} {'velocity':>9} {'torque':>7}")
+    print(f"{'id':>4} {'position rad':>12} {'velocity':>9} {'torque':>7}  ({args.model} ranges)")
     for a in answers:
         print(
             f"{a.motor_id:>4} {a.position_rad:>12.4f} {a.velocity_radps:>9.3f} {a.torque_nm:>7.3f}"

@@ -12,6 +12,13 @@
     # mitcan: interface = "slcan" | "socketcan" | "virtual", channel = "...", bitrate = 1000000
     timeout_ms = 20                 # per transaction
     retries = 2
+    # mitcan only, all optional: the actuators' firmware ranges and gains (default AK80-9,
+    # kp 40, kd 0.8), reply handling, can.Bus options, and per joint overrides:
+    # model = "AK60-6"  kp = 30.0  kd = 1.0  max_reply_age_ms = 20  reply_can_id = 0
+    # temperature_offset_c = 0.0
+    # [servo_bus.ranges]  p_max_rad, v_max_radps, kp_max, kd_max, t_max_nm (over the model)
+    # [servo_bus.options] sleep_after_open, tty_baudrate, rtscts, timeout
+    # [[servo_bus.actuators]]  joint = "J7"  model = "AK80-64"  (and kp, kd, [ranges])
 
     [ft_sensor]
     kind = "ft300"                  # or "dynpick"
@@ -25,7 +32,9 @@ Joints map to servo ids through the robot description (``servo_id``) and the cal
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
+from robot_runtime import registry
 from robot_runtime.config import Table, load_toml, resolve
 
 SERVO_BUS_KINDS = ("dynamixel", "mitcan")
@@ -36,8 +45,10 @@ CAN_INTERFACES = ("slcan", "socketcan", "virtual", "pcan", "kvaser", "serial")
 @dataclass(frozen=True, slots=True)
 class ServoBusConfig:
     """A servo bus: ``kind``; serial ``port`` (URL) and ``baud`` for Dynamixel; CAN
-    ``interface``, ``channel`` and ``bitrate`` for MIT actuators; per-transaction timeout (ms)
-    and bounded retries."""
+    ``interface``, ``channel`` and ``bitrate`` for MIT actuators, with ``mit``, what the file
+    says of their firmware ranges, gains and replies (a
+    :class:`drivers.mitcan.config.MitBusSettings`; ``None`` on Dynamixel); per-transaction
+    timeout (ms) and bounded retries."""
 
     kind: str
     port: str
@@ -47,6 +58,7 @@ class ServoBusConfig:
     bitrate: int
     timeout_ms: float
     retries: int
+    mit: Any = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,6 +126,8 @@ def parse_hardware(root: Table, source: str) -> HardwareConfig:
         bitrate = sb.integer("bitrate", 1_000_000, lo=10_000)
     timeout = sb.number("timeout_ms", 20.0, positive=True, hi=10_000.0)
     retries = sb.integer("retries", 2, lo=0)
+    parse_settings = registry.servo_bus_settings(kind)
+    mit = parse_settings(sb) if parse_settings is not None else None
     ft = root.table("ft_sensor")
     ft_kind = ft.text("kind", choices=FT_KINDS)
     ft_port = ft.text("port")
@@ -124,6 +138,8 @@ def parse_hardware(root: Table, source: str) -> HardwareConfig:
     return HardwareConfig(
         name=name,
         source=source,
-        servo_bus=ServoBusConfig(kind, port, baud, interface, channel, bitrate, timeout, retries),
+        servo_bus=ServoBusConfig(
+            kind, port, baud, interface, channel, bitrate, timeout, retries, mit
+        ),
         ft_sensor=FtSensorConfig(ft_kind, ft_port, ft_baud, ft_stale),
     )

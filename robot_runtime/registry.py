@@ -31,6 +31,11 @@ FT_SENSORS: dict[str, tuple[str, str]] = {
 }
 
 
+#: hardware config ``kind`` -> (module, parser) of the driver's own keys of ``[servo_bus]``:
+#: ``f(table) -> settings`` (kept in ``ServoBusConfig.mit``); kinds without any are absent
+SERVO_BUS_SETTINGS: dict[str, tuple[str, str]] = {
+    "mitcan": ("drivers.mitcan.config", "parse_bus_settings"),
+}
 #: hardware config ``kind`` -> (module, function) listing the servos that answer on a bus:
 #: dynamixel ``scan(url, bauds, *, ids)``, mitcan ``probe(interface, channel, ids)``
 SERVO_SCANNERS: dict[str, tuple[str, str]] = {
@@ -65,6 +70,14 @@ def servo_bus_driver(kind: str) -> Callable[..., Any]:
     """The factory of the servo-bus driver for hardware ``kind`` (errors as
     :func:`body_backend`)."""
     return _import("servo bus", SERVO_BUSES, kind)
+
+
+def servo_bus_settings(kind: str) -> Callable[..., Any] | None:
+    """The parser of the driver's own ``[servo_bus]`` keys for hardware ``kind`` (``None``:
+    the kind has none; errors as :func:`body_backend`)."""
+    if kind not in SERVO_BUS_SETTINGS:
+        return None
+    return _import("servo bus settings", SERVO_BUS_SETTINGS, kind)
 
 
 def ft_sensor_driver(kind: str) -> Callable[..., Any]:

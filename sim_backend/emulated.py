@@ -30,7 +30,7 @@ from sim_backend.backend import SimPlant, place
 from sim_backend.emulators.dynamixel import DynamixelEmulator
 from sim_backend.emulators.dynpick import DynPickEmulator
 from sim_backend.emulators.ft300 import Ft300Emulator
-from sim_backend.emulators.mitcan import MitCanEmulator
+from sim_backend.emulators.mitcan import AK80_9, ActuatorRanges, MitCanEmulator
 from sim_backend.faults import HEAT_RATE_C_PER_S, HEAT_START_C, FaultSpec
 from sim_backend.mjcf import build_model
 from sim_backend.model import ModelIndex
@@ -210,11 +210,25 @@ def start_emulated(
         )
     else:
         channel = f"emulated-mitcan-{os.getpid()}-{next(_channels)}"
+        ranges: ActuatorRanges | dict[str, ActuatorRanges] = AK80_9
+        reply_can_id = 0
+        if sb.mit is not None:
+            # the actuators' firmware holds the ranges the hardware file gives the host
+            ranges = {}
+            for joint in description.joints:
+                r = sb.mit.of(joint.name)[0]
+                ranges[joint.name] = ActuatorRanges(
+                    r.p_max_rad, r.v_max_radps, r.kp_max, r.kd_max, r.t_max_nm
+                )
+            if sb.mit.reply_can_id is not None:
+                reply_can_id = sb.mit.reply_can_id
         servo = MitCanEmulator(
             world,
             description,
             interface="virtual",
             channel=channel,
+            ranges=ranges,
+            reply_can_id=reply_can_id,
             bitrate=sb.bitrate if opts.pacing else None,
             rng=rng,
         )

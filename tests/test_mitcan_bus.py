@@ -627,3 +627,45 @@ def test_probe_asks_a_silent_actuator_again(rig: Rig) -> None:
     found = probe("virtual", rig.channel, range(1, 15), timeout_s=0.05, retries=1)
     assert [r.motor_id for r in found] == [i for i in range(1, 15) if i != 5]
     assert not any(rig.emu.motor_mode(j) for j in rig.emu.joint_names)  # torque stays off
+
+
+def test_scan_decodes_with_the_model_it_is_given(
+    small14_model: mujoco.MjModel,
+    small14: RobotDescription,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import drivers.mitcan.bus as mitcan_bus
+    from robot_runtime.cli import main
+    from sim_backend.emulators.mitcan import ActuatorRanges
+
+    used: list[object] = []
+    real_probe = mitcan_bus.probe
+
+    def probe(*args: object, **kwargs: object) -> list[codec.MitReply]:
+        used.append(kwargs.get("ranges"))
+        return real_probe(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(mitcan_bus, "probe", probe)
+
+    # AK80-64 firmware: velocities over ±8 rad/s, torques over ±144 N·m
+    ak80_64 = ActuatorRanges(12.5, 8.0, 500.0, 5.0, 144.0)
+    channel = _channel()
+    world = _world(small14_model)
+    emu = MitCanEmulator(world, small14, channel=channel, ranges=ak80_64).start()
+    try:
+        with emu.lock:
+            q = world.data.joint("J3").qpos[0]
+        assert main(["scan", "--can", f"virtual:{channel}", "--ids", "1-14", "--model",
+                     "AK80-64"]) == 0  # fmt: skip
+        out = capsys.readouterr().out
+        assert "(AK80-64 ranges)" in out and used == [PRESETS["AK80-64"]]
+        row = next(line.split() for line in out.splitlines() if line.split()[:1] == ["3"])
+        assert float(row[1]) == pytest.approx(q, abs=1e-3)
+        # an unknown model is one clear message, nothing sent
+        assert main(["scan", "--can", f"virtual:{channel}", "--model", "AK99"]) == 2
+        err = capsys.readouterr().err
+        assert "--model" in err and "AK99" in err and "AK80-64" in err
+        assert len(used) == 1
+    finally:
+        emu.stop()

@@ -41,6 +41,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from robot_runtime.config import Table, load_toml
+from robot_runtime.errors import ConfigError
 
 #: Largest CAN id an MIT actuator may have: the reply carries it in one byte (byte 0).
 MAX_CAN_ID = 0xFF
@@ -263,33 +264,26 @@ def _preset(t: Table, default: MitRanges | None) -> MitRanges | None:
     return PRESETS[t.text("model", choices=tuple(PRESETS))]
 
 
-def _gain(t: Table, key: str, default: float | None, hi: float) -> float:
+def _gain(t: Table, key: str, default: float | None, hi: float, where: str) -> float:
     if default is None and not t.has(key):
-        raise t.error(key, None, "missing (required here or in [mitcan])")
+        raise t.error(key, None, f"missing (required here or in {where})")
     return t.number(key, default, nonnegative=True, hi=hi)
 
 
-def parse_mitcan_config(t: Table) -> MitCanConfig:
-    """Build a :class:`MitCanConfig` from the ``[mitcan]`` table (layout in the module
-    docstring).  Does not call :meth:`~robot_runtime.config.Table.finish`: the owner of the
-    file does.
+@dataclass(frozen=True, slots=True)
+class _BusKeys:
+    """The keys a ``[mitcan]`` table and a hardware file's MIT ``[servo_bus]`` share."""
 
-    Raises:
-        ConfigError: a key missing, of the wrong type or out of range, an unknown preset,
-            a duplicate joint or CAN id; the message names the file, key and value.
-    """
-    import can  # python-can's list of interface names; imported here to keep it optional
+    ranges: MitRanges | None
+    kp: float | None
+    kd: float | None
+    max_reply_age_ms: float
+    reply_can_id: int | None
+    temperature_offset_c: float
+    options: tuple[tuple[str, OptionValue], ...]
 
-    interface = t.text("interface")
-    if interface not in can.VALID_INTERFACES:
-        known = ", ".join(sorted(can.VALID_INTERFACES))
-        raise t.error("interface", interface, f"unknown python-can interface; known: {known}")
-    channel = t.text("channel")
-    if not channel:
-        raise t.error("channel", channel, "must not be empty")
-    bitrate_raw = t.integer("bitrate", 1_000_000, lo=0)
-    timeout = t.number("reply_timeout_ms", 10.0, positive=True)
-    retries = t.integer("retries", 2, lo=0)
+
+def _bus_keys(t: Table) -> _BusKeys:
     max_age = t.number("max_reply_age_ms", 20.0, nonnegative=True)
     reply_id: int | None = None
     if t.has("reply_can_id"):
@@ -316,7 +310,41 @@ def parse_mitcan_config(t: Table) -> MitCanConfig:
                 options.append((key, ot.integer(key, lo=0)))
             else:
                 options.append((key, ot.number(key, nonnegative=True)))
+    return _BusKeys(default_ranges, kp, kd, max_age, reply_id, offset, tuple(options))
 
+
+def _actuator_keys(
+    at: Table, keys: _BusKeys, joint: str, where: str
+) -> tuple[MitRanges, float, float]:
+    """An actuator table's ranges and gains over the bus's defaults."""
+    ranges = _ranges(at, _preset(at, keys.ranges), f"joint {joint}")
+    kp = _gain(at, "kp", keys.kp, ranges.kp_max, where)
+    kd = _gain(at, "kd", keys.kd, ranges.kd_max, where)
+    return ranges, kp, kd
+
+
+def parse_mitcan_config(t: Table) -> MitCanConfig:
+    """Build a :class:`MitCanConfig` from the ``[mitcan]`` table (layout in the module
+    docstring).  Does not call :meth:`~robot_runtime.config.Table.finish`: the owner of the
+    file does.
+
+    Raises:
+        ConfigError: a key missing, of the wrong type or out of range, an unknown preset,
+            a duplicate joint or CAN id; the message names the file, key and value.
+    """
+    import can  # python-can's list of interface names; imported here to keep it optional
+
+    interface = t.text("interface")
+    if interface not in can.VALID_INTERFACES:
+        known = ", ".join(sorted(can.VALID_INTERFACES))
+        raise t.error("interface", interface, f"unknown python-can interface; known: {known}")
+    channel = t.text("channel")
+    if not channel:
+        raise t.error("channel", channel, "must not be empty")
+    bitrate_raw = t.integer("bitrate", 1_000_000, lo=0)
+    timeout = t.number("reply_timeout_ms", 10.0, positive=True)
+    retries = t.integer("retries", 2, lo=0)
+    keys = _bus_keys(t)
     actuators: list[MitActuator] = []
     joints: dict[str, int] = {}
     ids: dict[int, str] = {}
@@ -329,11 +357,9 @@ def parse_mitcan_config(t: Table) -> MitCanConfig:
             raise at.error("can_id", can_id, f"must be <= {MAX_CAN_ID} (the reply's byte 0)")
         if can_id in ids:
             raise at.error("can_id", can_id, f"duplicate CAN id (joint {ids[can_id]})")
-        if can_id == reply_id:
+        if can_id == keys.reply_can_id:
             raise at.error("can_id", can_id, "equals mitcan.reply_can_id")
-        ranges = _ranges(at, _preset(at, default_ranges), f"joint {joint}")
-        a_kp = _gain(at, "kp", kp, ranges.kp_max)
-        a_kd = _gain(at, "kd", kd, ranges.kd_max)
+        ranges, a_kp, a_kd = _actuator_keys(at, keys, joint, "[mitcan]")
         joints[joint] = can_id
         ids[can_id] = joint
         actuators.append(MitActuator(joint, can_id, ranges, a_kp, a_kd))
@@ -346,10 +372,139 @@ def parse_mitcan_config(t: Table) -> MitCanConfig:
         bitrate=bitrate_raw or None,
         reply_timeout_ms=timeout,
         retries=retries,
-        max_reply_age_ms=max_age,
-        reply_can_id=reply_id,
-        temperature_offset_c=offset,
-        options=tuple(options),
+        max_reply_age_ms=keys.max_reply_age_ms,
+        reply_can_id=keys.reply_can_id,
+        temperature_offset_c=keys.temperature_offset_c,
+        options=keys.options,
+    )
+
+
+#: What an MIT bus of a hardware file is when the file says nothing of its actuators.
+DEFAULT_MODEL = "AK80-9"
+#: Gains sent with every command when the hardware file gives none (N·m/rad, N·m·s/rad).
+DEFAULT_KP, DEFAULT_KD = 40.0, 0.8
+
+
+@dataclass(frozen=True, slots=True)
+class MitBusSettings:
+    """What a hardware file's MIT ``[servo_bus]`` says beyond interface, channel, bit rate,
+    timeout and retries: the actuators' firmware ranges and gains (a bus default, and per
+    joint overrides), reply handling and ``can.Bus`` options.  The CAN ids come from the
+    calibration (or the description's ``servo_id``), not from here.
+
+    Attributes:
+        ranges, kp, kd: every actuator's, unless ``joints`` says otherwise.
+        joints: ``(joint, ranges, kp, kd)`` of the actuators listed in
+            ``[[servo_bus.actuators]]``.
+        max_reply_age_ms, reply_can_id, temperature_offset_c, options: as in
+            :class:`MitCanConfig`.
+        source: the file and table they came from (for messages).
+    """
+
+    ranges: MitRanges = PRESETS[DEFAULT_MODEL]
+    kp: float = DEFAULT_KP
+    kd: float = DEFAULT_KD
+    joints: tuple[tuple[str, MitRanges, float, float], ...] = ()
+    max_reply_age_ms: float = 20.0
+    reply_can_id: int | None = None
+    temperature_offset_c: float = 0.0
+    options: tuple[tuple[str, OptionValue], ...] = ()
+    source: str = "<defaults>"
+
+    def of(self, joint: str) -> tuple[MitRanges, float, float]:
+        """The ranges, kp and kd of ``joint``'s actuator."""
+        for name, ranges, kp, kd in self.joints:
+            if name == joint:
+                return ranges, kp, kd
+        return self.ranges, self.kp, self.kd
+
+    def config(
+        self,
+        interface: str,
+        channel: str,
+        can_ids: Mapping[str, int],
+        *,
+        bitrate: int | None,
+        reply_timeout_ms: float,
+        retries: int,
+    ) -> MitCanConfig:
+        """The bus's :class:`MitCanConfig`; ``can_ids`` maps joint -> CAN id, in the bus's
+        joint order.
+
+        Raises:
+            ConfigError: a joint of ``joints`` is not on the bus, or the bus refuses the
+                settings (as :class:`MitCanConfig` and :class:`MitActuator` do).
+        """
+        unknown = sorted({name for name, *_ in self.joints} - set(can_ids))
+        if unknown:
+            raise ConfigError(
+                self.source,
+                "servo_bus.actuators",
+                ", ".join(unknown),
+                f"not a joint of this bus (its joints: {', '.join(can_ids)})",
+            )
+        try:
+            return self._config(interface, channel, can_ids, bitrate, reply_timeout_ms, retries)
+        except ValueError as exc:
+            raise ConfigError(self.source, "servo_bus", None, str(exc)) from None
+
+    def _config(
+        self,
+        interface: str,
+        channel: str,
+        can_ids: Mapping[str, int],
+        bitrate: int | None,
+        reply_timeout_ms: float,
+        retries: int,
+    ) -> MitCanConfig:
+        return MitCanConfig(
+            interface,
+            channel,
+            tuple(MitActuator(j, i, *self.of(j)) for j, i in can_ids.items()),
+            bitrate=bitrate,
+            reply_timeout_ms=reply_timeout_ms,
+            retries=retries,
+            max_reply_age_ms=self.max_reply_age_ms,
+            reply_can_id=self.reply_can_id,
+            temperature_offset_c=self.temperature_offset_c,
+            options=self.options,
+        )
+
+
+def parse_bus_settings(t: Table) -> MitBusSettings:
+    """The MIT keys of a hardware file's ``[servo_bus]`` (``model``, ``kp``, ``kd``,
+    ``[servo_bus.ranges]``, ``max_reply_age_ms``, ``reply_can_id``, ``temperature_offset_c``,
+    ``[servo_bus.options]``, and ``[[servo_bus.actuators]]`` of ``joint`` with its own
+    ``model``, ``kp``, ``kd`` or ``[ranges]``).  Without a model or ranges the actuators are
+    AK80-9s; without gains, kp 40 and kd 0.8.  Does not call ``finish``.
+
+    Raises:
+        ConfigError: a key of the wrong type or out of range, an unknown model, a joint
+            listed twice; the message names the file, key and value.
+    """
+    keys = _bus_keys(t)
+    ranges = keys.ranges or PRESETS[DEFAULT_MODEL]
+    kp = DEFAULT_KP if keys.kp is None else keys.kp
+    kd = DEFAULT_KD if keys.kd is None else keys.kd
+    if kp > ranges.kp_max or kd > ranges.kd_max:
+        raise t.error("kp", kp, f"the default gains exceed the ranges ({ranges})")
+    defaults = _BusKeys(ranges, kp, kd, 0.0, None, 0.0, ())
+    joints: list[tuple[str, MitRanges, float, float]] = []
+    for at in t.tables("actuators") if t.has("actuators") else ():
+        joint = at.text("joint")
+        if any(joint == name for name, *_ in joints):
+            raise at.error("joint", joint, "listed twice")
+        joints.append((joint, *_actuator_keys(at, defaults, joint, "[servo_bus]")))
+    return MitBusSettings(
+        ranges,
+        kp,
+        kd,
+        tuple(joints),
+        keys.max_reply_age_ms,
+        keys.reply_can_id,
+        keys.temperature_offset_c,
+        keys.options,
+        t.path,
     )
 
 
