@@ -24,6 +24,7 @@ import pytest
 from numpy.typing import NDArray
 
 import sim_backend.backend
+from robot_runtime.body import Observation
 from robot_runtime.cli import main
 from robot_runtime.config import Table
 from robot_runtime.control.paper import PaperController
@@ -31,7 +32,7 @@ from robot_runtime.control.params import ControllerParams, load_params
 from robot_runtime.description import RobotDescription, load_description
 from robot_runtime.errors import RobotRuntimeError
 from robot_runtime.hal import Lifecycle
-from robot_runtime.loop import LoopResult, TruthSample, run_closed_loop
+from robot_runtime.loop import BodyWrapper, LoopResult, TruthSample, run_closed_loop
 from robot_runtime.model.sagittal import SagittalModel
 from robot_runtime.safety import SafetyLimits, SafetyStage
 from robot_runtime.scenario import load_scenario
@@ -443,6 +444,69 @@ def test_ft_sensor_that_stops_streaming_stops_the_loop() -> None:
     assert "hold" in names or "estop" in names, result.events
     assert sim.bus.state is not Lifecycle.ACTIVE
     assert not sim.bus.torque_enabled.any()
+
+
+class StalledHost:
+    """A plant and a body around the sim's: at ``at_s`` the loop's clock jumps ``gap_s``
+    ahead (the host descheduled the loop, as the wall clock of a real run shows), and the
+    F/T sample stays the one before the stall for ``frozen`` reads (its reader thread has not
+    run yet), or for good (``frozen`` < 0: the sensor died during the stall)."""
+
+    def __init__(self, sim: SimRobot, at_s: float, gap_s: float, frozen: int) -> None:
+        self.sim, self.at_s, self.gap_s, self.frozen = sim, at_s, gap_s, frozen
+        self.offset = 0.0
+        self.stamp = math.nan
+        host = self
+
+        class Body(BodyWrapper):
+            def read(self, t: float = math.nan) -> Observation:
+                obs = self.inner.read(t)
+                if host.offset and host.frozen != 0:
+                    host.frozen -= 1
+                    obs.wrench.stamp_s = host.stamp  # no new sample yet
+                else:
+                    host.stamp = obs.wrench.stamp_s
+                return obs
+
+        self.body = Body(sim.body)
+
+    @property
+    def time_s(self) -> float:
+        return self.sim.plant.time_s + self.offset
+
+    def advance(self, dt: float) -> None:
+        self.sim.plant.advance(dt)
+        if not self.offset and self.sim.plant.time_s >= self.at_s:
+            self.offset = self.gap_s
+
+    def truth(self, out: TruthSample) -> None:
+        self.sim.plant.truth(out)
+
+
+def _stalled_run(frozen: int) -> LoopResult:
+    op = OperatorProfile(kind="steady_push", magnitude_n=0.3, start_s=0.5, ramp_s=0.5)
+    sim, controller = build_sim(op)
+    host = StalledHost(sim, 1.5, 0.3, frozen)
+    return run_closed_loop(
+        _description(), _params(), host.body, host, sim.mount, 2.5, DT,
+        controller=controller, tare_samples=TARE_TICKS,
+    )  # fmt: skip
+
+
+def test_a_stall_of_the_loop_is_not_a_silent_ft_sensor() -> None:
+    """300 ms of host stall, then three reads before the sensor's next sample: the loop goes
+    on (the sensor's silence counts from the resume); a sensor that never sends again is
+    still caught, one staleness timeout after the resume."""
+    from robot_runtime.loop import FT_TIMEOUT_S
+
+    result = _stalled_run(3)
+    assert result.fault is None, result.fault
+    assert len(result.trace) == round(2.5 / DT)
+    dead = _stalled_run(-1)
+    assert dead.fault is not None and "stopped streaming" in dead.fault
+    t = dead.column("t")
+    resumed = float(t[np.argmax(np.diff(t) > 0.2) + 1])
+    assert resumed + FT_TIMEOUT_S - DT <= float(t[-1]) <= resumed + FT_TIMEOUT_S + 2 * DT
 
 
 def _run_allowing_error(sim: SimRobot, controller: PaperController) -> LoopResult | None:
