@@ -38,11 +38,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import select
 import signal
 import statistics
 import subprocess
 import sys
 import time
+import tty
 from collections.abc import Iterator
 
 from drivers.dynamixel import DynamixelBus, codec
@@ -54,6 +56,8 @@ from sim_backend.world import SimWorld
 
 ROBOT = "small14"
 TARGET_RATIO = 0.9
+#: The bare peer's bytes: the 14-servo state Sync Read, its 14 replies, the goal Sync Write.
+PEER_REQUEST, PEER_REPLY, PEER_WRITE = 28, 14 * 21, 84
 #: Where the emulator runs: (own process, on this process's CPU, heading).
 PLACEMENTS = (
     (
@@ -230,6 +234,75 @@ def serve(baud: int, pacing: bool, same_cpu: bool = False) -> int:
     return 0
 
 
+def bare_serve(fd: int, baud: int) -> int:
+    """The bare peer's server (a child process on the parent's CPU): on the pty master
+    ``fd``, answer each request byte ``1`` (a Sync Read of :data:`PEER_REQUEST` bytes) with
+    :data:`PEER_REPLY` zero bytes when the wire model says their last byte arrives, and take
+    each byte ``2`` (a Sync Write of :data:`PEER_WRITE` bytes) as wire time only: the
+    emulator's pacing with no protocol work at all.  Runs until the parent ends it."""
+    tty.setraw(fd)
+    byte_s = 10.0 / baud
+    wire_free = 0.0
+    buf = b""
+    while True:
+        select.select([fd], [], [])
+        data = os.read(fd, 65536)
+        t = time.perf_counter()
+        if not data:
+            return 0
+        buf += data
+        while buf:
+            if buf[0] == 1 and len(buf) >= PEER_REQUEST:
+                buf = buf[PEER_REQUEST:]
+                end = max(t, wire_free) + (PEER_REQUEST + PEER_REPLY) * byte_s
+                wire_free = end
+                while (left := end - time.perf_counter()) > 0.0:
+                    if left > 150e-6:
+                        time.sleep(left - 100e-6)
+                os.write(fd, bytes(PEER_REPLY))
+            elif buf[0] == 2 and len(buf) >= PEER_WRITE:
+                buf = buf[PEER_WRITE:]
+                wire_free = max(t, wire_free) + PEER_WRITE * byte_s
+            else:
+                break
+
+
+def bare_peer_cycle(baud: int, cycles: int = 1000, warmup: int = 100) -> dict[str, float]:
+    """The floor of this machine under :func:`dynamixel_cycle`: the same bytes each way and
+    the same wire-time pacing over a pty, between a bare host and a bare server in a child
+    process on this CPU (:func:`bare_serve`), neither doing any protocol work.  Returns
+    ``cycle_ms`` (median), ``limit_ms`` and ``ratio`` as :func:`dynamixel_cycle` does."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    argv = [sys.executable, os.path.abspath(__file__), "--bare-serve", str(baud), str(master)]
+    child = subprocess.Popen(argv, pass_fds=(master,), stdin=subprocess.DEVNULL)
+    os.close(master)
+    os.set_blocking(slave, False)
+    request = bytes((1,)) + bytes(PEER_REQUEST - 1)
+    write = bytes((2,)) + bytes(PEER_WRITE - 1)
+    durations: list[float] = []
+    try:
+        for k in range(warmup + cycles):
+            t0 = time.perf_counter()
+            os.write(slave, request)
+            got = 0
+            deadline = t0 + 1.0
+            while got < PEER_REPLY and time.perf_counter() < deadline:
+                select.select([slave], [], [], 0.05)
+                with contextlib.suppress(BlockingIOError):
+                    got += len(os.read(slave, PEER_REPLY - got))
+            os.write(slave, write)
+            if k >= warmup and got == PEER_REPLY:
+                durations.append(time.perf_counter() - t0)
+    finally:
+        os.kill(child.pid, signal.SIGTERM)
+        child.wait(10)
+        os.close(slave)
+    limit = (PEER_REQUEST + PEER_REPLY + PEER_WRITE) * 10.0 / baud
+    median = statistics.median(durations)
+    return {"limit_ms": limit * 1e3, "cycle_ms": median * 1e3, "ratio": limit / median}
+
+
 def best_of(repeat: int, baud: int, **kwargs: object) -> dict[str, float]:
     """:func:`dynamixel_cycle` ``repeat`` times; the run with the shortest median cycle."""
     runs = [dynamixel_cycle(baud, **kwargs) for _ in range(max(1, repeat))]  # type: ignore[arg-type]
@@ -260,7 +333,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--serve", type=int, metavar="BAUD", help=argparse.SUPPRESS)
     parser.add_argument("--no-pacing", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--same-cpu", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--bare-serve", nargs=2, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.bare_serve is not None:
+        return bare_serve(args.bare_serve[1], args.bare_serve[0])
     if args.serve is not None:
         return serve(args.serve, not args.no_pacing, args.same_cpu)
     print(
@@ -273,6 +349,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     with pinned(not args.no_pin) as cpu:
         print("pinned to CPU", cpu if cpu is not None else "(none)")
+        peers = {
+            baud: min(
+                (bare_peer_cycle(baud, args.cycles) for _ in range(max(1, args.repeat))),
+                key=lambda r: r["cycle_ms"],
+            )
+            for baud in (1_000_000, 4_000_000)
+        }
+        print(
+            "peer, this machine's floor: the same bytes and wire-time pacing over a pty between "
+            "a bare host and a bare server process on this CPU, no protocol work:"
+        )
+        for baud, r in peers.items():
+            print(
+                f"{'bare pty peer':<20} {baud / 1e6:3.1f} Mbaud: limit {r['limit_ms']:.3f} ms, "
+                f"cycle {r['cycle_ms']:.3f} ms median, ratio {r['ratio']:.3f}"
+            )
         for separate, same_cpu, title in PLACEMENTS:
             print(title)
             for baud in (1_000_000, 4_000_000):
@@ -287,6 +379,11 @@ def main(argv: list[str] | None = None) -> int:
                     software = best_of(args.repeat, baud, pacing=False, **kw)
                     name = "dynamixel fast read" if fast else "dynamixel sync read"
                     print(_line(name, paced, software))
+                    if not fast:
+                        print(
+                            f"{'':<20} against the bare peer: "
+                            f"{paced['ratio'] / peers[baud]['ratio']:.3f}"
+                        )
     if not args.no_can:
         # the CAN half lives beside this file (bench/bus_cycle_can.py)
         sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))

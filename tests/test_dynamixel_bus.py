@@ -549,3 +549,7 @@ def test_bench_cycle_is_never_faster_than_the_wire() -> None:
     # the emulator in a child process on this process's CPU paces the same wire
     r = bench.dynamixel_cycle(BAUD, cycles=30, warmup=5, separate_process=True, same_cpu=True)
     assert r["cycle_ms"] >= 0.999 * r["limit_ms"] and r["retries"] >= 0.0
+    # the bare peer paces the same bytes: never faster than the wire either
+    peer = bench.bare_peer_cycle(BAUD, cycles=30, warmup=5)
+    assert peer["limit_ms"] == pytest.approx(r["limit_ms"])
+    assert peer["cycle_ms"] >= 0.999 * peer["limit_ms"] and 0.0 < peer["ratio"] <= 1.001
