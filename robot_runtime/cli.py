@@ -164,7 +164,6 @@ def _parser() -> argparse.ArgumentParser:
     scan.add_argument("--ids", default="1-32", help="ids to probe, e.g. 1-14 (MIT CAN)")
     scan.add_argument(
         "--model",
-        default="AK80-9",
         help="MIT CAN: the actuators' firmware ranges, to decode the replies (a preset of "
         "drivers/mitcan/config.py; default AK80-9)",
     )
@@ -577,17 +576,16 @@ def _cmd_scan(args: argparse.Namespace) -> int:
         raise ConfigError(
             "--can", "", args.can, "expected INTERFACE:CHANNEL, e.g. slcan:/dev/ttyACM0"
         )
-    from drivers.mitcan.config import PRESETS
+    from drivers.mitcan.config import DEFAULT_MODEL, PRESETS
 
-    if args.model not in PRESETS:
-        raise ConfigError(
-            "--model", "", args.model, f"unknown MIT model; known: {', '.join(PRESETS)}"
-        )
-    answers = probe(interface, channel, _id_range(args.ids), ranges=PRESETS[args.model])
+    model = args.model or DEFAULT_MODEL
+    if model not in PRESETS:
+        raise ConfigError("--model", "", model, f"unknown MIT model; known: {', '.join(PRESETS)}")
+    answers = probe(interface, channel, _id_range(args.ids), ranges=PRESETS[model])
     if not answers:
         print(f"no MIT actuator answered on {interface}:{channel}")
         return EXIT_FAULT
-    print(f"{'id':>4} {'position rad':>12} {'velocity':>9} {'torque':>7}  ({args.model} ranges)")
+    print(f"{'id':>4} {'position rad':>12} {'velocity':>9} {'torque':>7}  ({model} ranges)")
     for a in answers:
         print(
             f"{a.motor_id:>4} {a.position_rad:>12.4f} {a.velocity_radps:>9.3f} {a.torque_nm:>7.3f}"

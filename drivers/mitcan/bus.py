@@ -507,9 +507,9 @@ def probe(
     Raises:
         CommunicationError: the interface cannot be opened.
     """
-    from drivers.mitcan.config import PRESETS
+    from drivers.mitcan.config import DEFAULT_MODEL, PRESETS
 
-    r = ranges if ranges is not None else PRESETS["AK80-9"]
+    r = ranges if ranges is not None else PRESETS[DEFAULT_MODEL]
     wanted = list(ids)
     by_id = {i: r for i in wanted}
     kwargs: dict[str, Any] = {}

@@ -102,6 +102,10 @@ PRESETS: Mapping[str, MitRanges] = {
 }
 
 _RANGE_KEYS = tuple(f.name for f in fields(MitRanges))
+#: What an MIT bus is when its configuration says nothing of its actuators.
+DEFAULT_MODEL = "AK80-9"
+#: Gains sent with every command when none are given (N·m/rad, N·m·s/rad).
+DEFAULT_KP, DEFAULT_KD = 40.0, 0.8
 
 
 @dataclass(frozen=True, slots=True)
@@ -212,8 +216,8 @@ class MitCanConfig:
         can_ids: Mapping[str, int],
         *,
         ranges: MitRanges | None = None,
-        kp: float = 40.0,
-        kd: float = 0.8,
+        kp: float = DEFAULT_KP,
+        kd: float = DEFAULT_KD,
         bitrate: int | None = 1_000_000,
         reply_timeout_ms: float = 10.0,
         retries: int = 2,
@@ -227,7 +231,7 @@ class MitCanConfig:
         ``can_ids`` maps joint -> CAN id, in the bus's joint order (e.g. built from the robot
         description's ``servo_id``); the other arguments are the fields of this class.
         """
-        r = PRESETS["AK80-9"] if ranges is None else ranges
+        r = PRESETS[DEFAULT_MODEL] if ranges is None else ranges
         return cls(
             interface,
             channel,
@@ -379,12 +383,6 @@ def parse_mitcan_config(t: Table) -> MitCanConfig:
     )
 
 
-#: What an MIT bus of a hardware file is when the file says nothing of its actuators.
-DEFAULT_MODEL = "AK80-9"
-#: Gains sent with every command when the hardware file gives none (N·m/rad, N·m·s/rad).
-DEFAULT_KP, DEFAULT_KD = 40.0, 0.8
-
-
 @dataclass(frozen=True, slots=True)
 class MitBusSettings:
     """What a hardware file's MIT ``[servo_bus]`` says beyond interface, channel, bit rate,
@@ -444,31 +442,20 @@ class MitBusSettings:
                 f"not a joint of this bus (its joints: {', '.join(can_ids)})",
             )
         try:
-            return self._config(interface, channel, can_ids, bitrate, reply_timeout_ms, retries)
+            return MitCanConfig(
+                interface,
+                channel,
+                tuple(MitActuator(j, i, *self.of(j)) for j, i in can_ids.items()),
+                bitrate=bitrate,
+                reply_timeout_ms=reply_timeout_ms,
+                retries=retries,
+                max_reply_age_ms=self.max_reply_age_ms,
+                reply_can_id=self.reply_can_id,
+                temperature_offset_c=self.temperature_offset_c,
+                options=self.options,
+            )
         except ValueError as exc:
             raise ConfigError(self.source, "servo_bus", None, str(exc)) from None
-
-    def _config(
-        self,
-        interface: str,
-        channel: str,
-        can_ids: Mapping[str, int],
-        bitrate: int | None,
-        reply_timeout_ms: float,
-        retries: int,
-    ) -> MitCanConfig:
-        return MitCanConfig(
-            interface,
-            channel,
-            tuple(MitActuator(j, i, *self.of(j)) for j, i in can_ids.items()),
-            bitrate=bitrate,
-            reply_timeout_ms=reply_timeout_ms,
-            retries=retries,
-            max_reply_age_ms=self.max_reply_age_ms,
-            reply_can_id=self.reply_can_id,
-            temperature_offset_c=self.temperature_offset_c,
-            options=self.options,
-        )
 
 
 def parse_bus_settings(t: Table) -> MitBusSettings:
