@@ -329,8 +329,8 @@ def run_closed_loop(
         tare_samples: unloaded samples for the F/T tare, one per control period.
         ft_timeout_s: a wrench whose stamp has not advanced for this long is stale: the sensor
             stopped streaming, the loop holds the robot and stops (s).  A gap of more than
-            half of it between two ticks is a stall of the loop itself: the count restarts
-            at the resume, once until a fresh wrench comes.
+            half of it between two ticks is a stall of the loop itself: one control period
+            of it counts.
         realtime: pace ticks to wall-clock deadlines (else lockstep: as fast as possible).
         progress: called with the fraction done about every 5 %.
         on_tick: called with each tick's finished trace row (columns :func:`trace_columns`;
@@ -447,7 +447,6 @@ def _loop(
     overruns = 0
     last_stamp, last_fresh = math.nan, 0.0
     last_t = math.nan
-    graced = False  # a stall was forgiven since the last fresh wrench
     held = False
     every = max(1, n // 20)
     perf = time.perf_counter_ns
@@ -472,16 +471,14 @@ def _loop(
                         body.estop(t, f"protection stop, and holding failed: {exc}")
                     break
             stamp = obs.wrench.stamp_s
-            if t - last_t > 0.5 * ft_timeout_s and not graced:
+            if t - last_t > 0.5 * ft_timeout_s:
                 # this loop itself did not run for that long (a host stall): the sensor's
-                # frames may be queued behind it, so its silence is counted from now (once
-                # until a fresh wrench comes: a sensor that stays silent is still caught)
-                last_fresh = t
-                graced = True
+                # frames may be queued behind it, so one period of the gap counts towards
+                # its silence (stalls in a row still add up: a dead sensor is caught)
+                last_fresh += t - last_t - dt
             last_t = t
             if stamp != last_stamp:
                 last_stamp, last_fresh = stamp, t
-                graced = False
             elif t - last_fresh > ft_timeout_s:
                 raise CommunicationError(
                     body.sensor.name,

@@ -14,6 +14,7 @@ import itertools
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -224,13 +225,14 @@ def test_hold_then_relax_as_the_event_log_shows(running: Running) -> None:
         last_cmd = brain.last_sent_wall
         wait_for(lambda: "relaxed" in r.node.events.names(), 5.0, "relaxed")
         hold, relaxed = r.event("watchdog_hold"), r.event("relaxed")
-        # a stall of the host in between restarts the count at the body's resume
-        resumed = [
-            e["wall_time"]
+        # a stall of the host in between is not counted (but one period of it)
+        stalled_s = sum(
+            float(m[1]) * 1e-3
             for e in read_events(r.log)
             if e["event"] == "body_stalled" and last_cmd < e["wall_time"] <= hold["wall_time"]
-        ]
-        held_after = hold["wall_time"] - max([last_cmd, *resumed])
+            if (m := re.search(r"did not run for (\d+) ms", e["reason"]))
+        )
+        held_after = hold["wall_time"] - last_cmd - stalled_s
         # the hold comes within cmd_timeout + one cycle (+3 cycles and slack on a loaded host)
         assert 0.1 - 0.002 <= held_after <= 0.1 + 3 * DT + SLACK_S, held_after
         relaxed_after = relaxed["wall_time"] - hold["wall_time"]
@@ -276,12 +278,12 @@ def test_a_stall_of_the_host_is_not_taken_for_a_lost_brain(running: Running) -> 
         for _ in range(3):
             _stall_the_interpreter(0.3)  # three times the command timeout
             time.sleep(0.2)
-        assert r.node.wd.mode == "active", [e["event"] for e in read_events(r.log)]
+        assert r.node.wd.mode == "active", [(e["event"], e["reason"]) for e in read_events(r.log)]
         names = r.node.events.names()
         assert "watchdog_hold" not in names
         stalled = [e for e in read_events(r.log) if e["event"] == "body_stalled"]
         assert len(stalled) >= 3 and r.node.wd.stalls >= 3
-        assert all("command timeout restarts" in e["reason"] for e in stalled)
+        assert all("of it count towards the command timeout" in e["reason"] for e in stalled)
         assert r.node.status()["counters"]["body_stalls"] == r.node.wd.stalls
         # a brain that really goes silent is still held, one timeout after it stopped
         brain.paused.set()

@@ -467,6 +467,10 @@ def test_a_stall_of_the_brain_is_not_taken_for_a_hung_body() -> None:
     assert stats2.stalls == 1
     age = feed2.age_s()
     assert 0.09 <= age < 0.3, age  # counted from the wake-up, not from the last STATE
+    # a second stall with no STATE since the first is not forgiven: the body is hung
+    feed2._queue.ready = _LateWaker(0.2, lambda: None)
+    assert not feed2.wait_next(0.1)
+    assert stats2.stalls == 1 and feed2.age_s() >= 0.3
 
 
 def test_a_wait_that_ends_on_time_is_no_stall() -> None:

@@ -496,7 +496,7 @@ def _stalled_run(frozen: int) -> LoopResult:
 def test_a_stall_of_the_loop_is_not_a_silent_ft_sensor() -> None:
     """300 ms of host stall, then three reads before the sensor's next sample: the loop goes
     on (the sensor's silence counts from the resume); a sensor that never sends again is
-    still caught, one staleness timeout after the resume."""
+    still caught, about one staleness timeout after the resume."""
     from robot_runtime.loop import FT_TIMEOUT_S
 
     result = _stalled_run(3)
@@ -506,7 +506,7 @@ def test_a_stall_of_the_loop_is_not_a_silent_ft_sensor() -> None:
     assert dead.fault is not None and "stopped streaming" in dead.fault
     t = dead.column("t")
     resumed = float(t[np.argmax(np.diff(t) > 0.2) + 1])
-    assert resumed + FT_TIMEOUT_S - DT <= float(t[-1]) <= resumed + FT_TIMEOUT_S + 2 * DT
+    assert resumed + FT_TIMEOUT_S - 2 * DT <= float(t[-1]) <= resumed + FT_TIMEOUT_S + 2 * DT
 
 
 def _run_allowing_error(sim: SimRobot, controller: PaperController) -> LoopResult | None:

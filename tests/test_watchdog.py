@@ -107,33 +107,76 @@ def test_hold_exactly_after_cmd_timeout() -> None:
     assert wd.holds == 1
 
 
-def test_a_stall_of_the_body_restarts_the_timeout_at_the_resume() -> None:
+def test_a_stall_of_the_body_counts_one_period_of_it() -> None:
     wd = _wd()
     t = _active(wd)
     wd.command(t)
     resume = t + 0.25  # the body's loop did not run for 250 ms
-    wd.stalled(resume, 0.25)
+    wd.stalled(resume, 0.25, 0.005)
     trs = wd.step(resume)
     assert _events(trs) == ["body_stalled"] and wd.mode == "active"
-    assert "250 ms" in trs[0].reason and wd.stalls == 1
+    assert "250 ms" in trs[0].reason and "5 ms of it count" in trs[0].reason
+    assert wd.stalls == 1
     # the command queued behind the stall keeps it active
     assert wd.command(resume + 0.002)
     assert wd.step(resume + 0.002 + TIMEOUT_S - 1e-6) == [] and wd.mode == "active"
-    # a brain that went silent is held one timeout after the resume, not later
+    # a brain that went silent is held once the body listened for the timeout in vain
     wd2 = _wd()
     t2 = _active(wd2)
     wd2.command(t2)
-    wd2.stalled(t2 + 0.25, 0.25)
-    assert wd2.step(t2 + 0.25 + TIMEOUT_S - 1e-6)[-1].event == "body_stalled"
-    trs = wd2.step(t2 + 0.25 + TIMEOUT_S + 1e-6)
-    assert _events(trs) == ["watchdog_hold"] and "resumed from a stall" in trs[0].reason
+    wd2.stalled(t2 + 0.25, 0.25, 0.005)
+    forgiven = 0.245
+    assert _events(wd2.step(t2 + forgiven + TIMEOUT_S - 1e-6)) == ["body_stalled"]
+    trs = wd2.step(t2 + forgiven + TIMEOUT_S + 1e-6)
+    assert _events(trs) == ["watchdog_hold"]
+    assert "245 ms of host stalls not counted" in trs[0].reason
+
+
+def test_a_command_that_came_before_the_stall_leaves_it_forgiven() -> None:
+    """The node takes its queue after it reports the stall: a command stamped before the
+    resume is taken then, and must not count the stall against the brain again."""
+    wd = _wd()
+    t = _active(wd)
+    wd.command(t)
+    resume = t + 0.3
+    wd.stalled(resume, 0.3, 0.005)
+    assert wd.command(t + 0.002)  # arrived before the stall, taken after it
+    assert _events(wd.step(resume)) == ["body_stalled"] and wd.mode == "active"
+    assert wd.step(resume + 0.05) == [] and wd.mode == "active"
+
+
+def test_stalls_in_a_row_add_up() -> None:
+    """A dead brain behind a body that stalls every cycle is still held: each 60 ms gap
+    counts one 4.5 ms period, so the 100 ms timeout runs out at the 23rd stall."""
+    wd = _wd()
+    t = _active(wd)
+    wd.command(t)
+    now, stalls = t, 0
+    while wd.mode == "active" and stalls < 30:
+        now += 0.06
+        stalls += 1
+        wd.stalled(now, 0.06, 0.0045)
+        wd.step(now)
+    assert wd.mode == "hold" and stalls == 23, stalls
+    # a command in between starts the count afresh
+    wd2 = _wd()
+    t2 = _active(wd2)
+    wd2.command(t2)
+    now = t2
+    for k in range(40):
+        now += 0.06
+        wd2.stalled(now, 0.06, 0.005)
+        if k % 10 == 0:
+            wd2.command(now)
+        wd2.step(now)
+    assert wd2.mode == "active"
 
 
 def test_without_stall_grace_the_stall_counts_against_the_brain() -> None:
     wd = _wd(stall_grace=False)
     t = _active(wd)
     wd.command(t)
-    wd.stalled(t + 0.25, 0.25)
+    wd.stalled(t + 0.25, 0.25, 0.005)
     trs = wd.step(t + 0.25)
     assert _events(trs) == ["body_stalled", "watchdog_hold"] and wd.mode == "hold"
     assert "stall_grace off" in trs[0].reason
@@ -141,12 +184,12 @@ def test_without_stall_grace_the_stall_counts_against_the_brain() -> None:
 
 def test_a_stall_while_not_driven_changes_nothing() -> None:
     wd = _wd()
-    wd.stalled(1.0, 0.3)
+    wd.stalled(1.0, 0.3, 0.005)
     assert wd.step(1.0) == [] and wd.stalls == 1 and wd.mode == "inactive"
     # a lost presence token holds at once, stall or not
     t = _active(wd, 2.0)
     wd.brain(True, t)
-    wd.stalled(t + 0.2, 0.2)
+    wd.stalled(t + 0.2, 0.2, 0.005)
     wd.brain(False, t + 0.2)
     assert _events(wd.step(t + 0.2))[-1] == "brain_lost" and wd.mode == "hold"
 

@@ -335,9 +335,11 @@ class BodyNode:
         self._last_cycle = now
         if gap > self._stall_s:
             # the host descheduled this loop: what queued behind the stall is read before
-            # anyone is blamed for silence (the brain's commands, the F/T stream)
-            self.wd.stalled(now, gap)
-            self._wrench_fresh_t = math.nan
+            # anyone is blamed for silence (the brain's commands, the F/T stream); of the
+            # gap, one period counts (stalls in a row still add up)
+            self.wd.stalled(now, gap, self.dt)
+            if self.plant is None:  # body time is the host's (a plant's stands still)
+                self._wrench_fresh_t += gap - self.dt  # NaN (no sample yet) stays NaN
         while self._presence.changes:
             alive = self._presence.changes.popleft()
             self._last_seq = None  # a new brain numbers its commands afresh

@@ -310,10 +310,11 @@ class StateFeed:
             now = time.monotonic()
             left = deadline - now
             if left <= 0.0:
-                if graced or now - deadline <= STALL_S:
+                if graced or now - deadline <= STALL_S or self.resumed_s > self.arrival_s:
                     return False
                 # this thread woke far past its deadline: the host stalled it, and the
                 # STATEs sent meanwhile may still be on their way; the count restarts now
+                # (once until a STATE comes: stalls in a row do not hide a hung body)
                 graced = True
                 self.stats.stalls += 1
                 self.resumed_s = now

@@ -19,11 +19,11 @@ the mode into device actions.  Modes (:data:`robot_runtime.transport.messages.MO
 * A hold never resumes by itself when commands come back: only an explicit enable re-arms.
 * The brain's silence is measured over time the body was running to hear it: when the
   caller reports that its own loop stalled (:meth:`Watchdog.stalled`: the host descheduled
-  it longer than half ``cmd_timeout_ms``), the count restarts at the resume, so a command
-  that was queued behind the stall is not taken for a lost brain (event ``body_stalled``;
-  ``stall_grace = False`` turns this off).  A brain that really went silent is still held at
-  most ``cmd_timeout_ms`` after the body runs again; its presence token going away holds at
-  once, stall or not.
+  it longer than half ``cmd_timeout_ms``), only about one period of the gap counts, so a
+  command that was queued behind the stall is not taken for a lost brain (event
+  ``body_stalled``; ``stall_grace = False`` counts the whole gap).  Stalls in a row still
+  add up: a brain that went silent is held after ``cmd_timeout_ms`` of listening, whatever
+  the stalls; its presence token going away holds at once, stall or not.
 * In ``relaxed``, ``relax_action`` says what the body does: ``torque_off`` (limp) or
   ``relax`` (torque on, goals following the measured positions: compliant, no stiffness).
 """
@@ -154,7 +154,8 @@ class Watchdog:
         self._relax_s = config.relax_after_ms * 1e-3
         self._enabled_at = -math.inf
         self._last_cmd = -math.inf
-        self._resumed_at = -math.inf
+        self._forgiven_s = 0.0  # stalled time not counted since the last command or enable
+        self._stalled_at = -math.inf  # when the last stall ended (the caller's resume)
         self._ramp_start = math.nan
         self._hold_since = math.nan
         self._pending: list[Transition] = []
@@ -200,6 +201,7 @@ class Watchdog:
         was = self.mode
         self.fault_reason = None
         self._enabled_at = now
+        self._forgiven_s = 0.0
         self._ramp_start = math.nan
         self._to(
             REARM,
@@ -246,7 +248,12 @@ class Watchdog:
         if self.mode not in DRIVEN:
             self.ignored += 1
             return False
-        self._last_cmd = now
+        if now >= self._last_cmd:
+            self._last_cmd = now
+            if now >= self._stalled_at:
+                # a command that came after the stall: nothing since it was a stall; one
+                # that came before it (taken only now) leaves the stall forgiven
+                self._forgiven_s = 0.0
         if not self.has_goal:
             self._ramp_start = max(now, self._enabled_at)
         return True
@@ -263,15 +270,17 @@ class Watchdog:
         else:
             self._event("brain_lost", f"the brain's presence token went away ({self.mode})", now)
 
-    def stalled(self, now: float, gap_s: float) -> None:
+    def stalled(self, now: float, gap_s: float, counted_s: float) -> None:
         """The caller's own loop did not run for ``gap_s`` (s) before ``now``: with
-        ``stall_grace``, a driven body counts the brain's silence from ``now``."""
+        ``stall_grace``, a driven body counts only ``counted_s`` of it (about one period: the
+        time it was listening) towards the brain's silence."""
         self.stalls += 1
         if self.mode not in DRIVEN:
             return
         if self.config.stall_grace:
-            self._resumed_at = now
-            words = "the command timeout restarts now"
+            self._forgiven_s += max(0.0, gap_s - counted_s)
+            self._stalled_at = now
+            words = f"{counted_s * 1e3:.0f} ms of it count towards the command timeout"
         else:
             words = "counted against the brain (stall_grace off)"
         self._event(
@@ -310,20 +319,21 @@ class Watchdog:
         list is reused by the next call: read it before)."""
         mode = self.mode
         if mode in DRIVEN:
-            ref = max(self._last_cmd, self._enabled_at, self._resumed_at)
-            if now - ref > self._timeout_s:
-                if ref == self._resumed_at > self._last_cmd:
-                    what = "since the body resumed from a stall"
-                elif self._last_cmd < self._enabled_at:
-                    what = "since the enable"
-                else:
-                    what = ""
+            ref = max(self._last_cmd, self._enabled_at)
+            silent = now - ref - self._forgiven_s  # the time the body listened in vain
+            if silent > self._timeout_s:
+                what = "since the enable" if self._last_cmd < self._enabled_at else ""
+                stalls = (
+                    f", {self._forgiven_s * 1e3:.0f} ms of host stalls not counted"
+                    if self._forgiven_s
+                    else ""
+                )
                 self._hold(
                     now,
                     "watchdog_hold",
-                    f"no valid command for {(now - ref) * 1e3:.0f} ms {what}".rstrip()
-                    + f" (timeout {self.config.cmd_timeout_ms:g} ms): holding the measured "
-                    "positions",
+                    f"no valid command for {silent * 1e3:.0f} ms {what}".rstrip()
+                    + f" (timeout {self.config.cmd_timeout_ms:g} ms{stalls}): holding the "
+                    "measured positions",
                 )
             elif (
                 mode == REARM
