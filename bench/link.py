@@ -148,13 +148,16 @@ class Row:
     lost: int = 0
 
 
-def bare_timer(seconds: float, period_s: float) -> dict[str, float]:
+def bare_timer(
+    seconds: float, period_s: float, stop: threading.Event | None = None
+) -> dict[str, float]:
     """A loop that does nothing but keep a ``period_s`` deadline for ``seconds`` (s), paced
     as the body node paces its cycles (deadline += period, a wait for the rest, a late
     deadline moved on): its intervals between cycle starts, and how many exceed
     :data:`LATE_FACTOR` periods.  Run as a process of its own beside the body and the
-    brain, it is the machine's floor under the body's late cycles."""
-    stop = threading.Event()
+    brain, it is the machine's floor under the body's late cycles.  ``stop`` ends it early
+    (the figures so far are returned)."""
+    stop = stop or threading.Event()
     late = n = 0
     longest = 0.0
     deadline = last = time.perf_counter()
@@ -162,7 +165,7 @@ def bare_timer(seconds: float, period_s: float) -> dict[str, float]:
     while True:
         deadline += period_s
         now = time.perf_counter()
-        if now >= end:
+        if now >= end or stop.is_set():
             break
         if now < deadline:
             stop.wait(deadline - now)
@@ -412,6 +415,8 @@ def run_body_and_brain(scenario: str, duration_s: float, cmd_timeout_ms: float) 
                 )  # fmt: skip
                 cpu0 = _children_cpu_s()
                 status, words = _run_brain_process(brain_argv, duration_s + BRAIN_SLACK_S)
+                if timer.poll() is None:
+                    os.kill(timer.pid, signal.SIGTERM)  # the brain ended: so does the peer
                 try:
                     timer_out, _ = timer.communicate(timeout=BRAIN_SLACK_S)
                     timer_figures = json.loads(timer_out)
@@ -753,7 +758,9 @@ def main() -> None:
         _echo(args.echo, args.prefix)
         return
     if args.timer is not None:
-        print(json.dumps(bare_timer(args.timer, args.period)))
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        print(json.dumps(bare_timer(args.timer, args.period, stop)))
         return
     if args.count < 1 or args.warmup < 0 or not args.split_seconds > 0:
         parser.error("--count must be >= 1, --warmup >= 0, --split-seconds > 0")
