@@ -32,13 +32,14 @@ The F/T suite's tare test needs the fixture's sensor under a constant load.
 from __future__ import annotations
 
 import math
-from typing import ClassVar
+import time
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from robot_runtime.errors import HalError, LifecycleError
+from robot_runtime.errors import CommunicationError, HalError, LifecycleError
 from robot_runtime.hal import ForceTorqueSensor, JointStates, Lifecycle, ServoBus, Wrench
 
 FloatArray = NDArray[np.float64]
@@ -401,3 +402,24 @@ class ForceTorqueSensorContract:
         assert sensor.fault_reason is None
         self.settle(sensor)
         assert math.isfinite(sensor.read().stamp_s)
+
+
+def check_a_stalled_reader_is_not_a_silent_sensor(sensor: Any, silent_words: str) -> None:
+    """The reader (or poller) thread of a configured serial F/T ``sensor`` (stale timeout
+    0.5 s) stops looking at the port, as a host stall does, while frames wait: reads keep
+    the newest sample, stamp unchanged, up to twice the stale timeout; then the silence is
+    the sensor's (``silent_words`` in the error).  Closes the sensor."""
+    try:
+        sensor._stop.set()
+        assert sensor._thread is not None
+        sensor._thread.join(1.0)
+        stopped = time.monotonic()
+        last = sensor.read().stamp_s
+        time.sleep(0.6)  # past the stale timeout, well within twice it
+        assert sensor.read().stamp_s == last  # the newest sample, its stamp unchanged
+        assert sensor.stalls_forgiven >= 1
+        time.sleep(max(0.0, stopped + 1.1 - time.monotonic()))
+        with pytest.raises(CommunicationError, match=silent_words):
+            sensor.read()
+    finally:
+        sensor.close()

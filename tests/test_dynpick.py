@@ -31,7 +31,12 @@ from sim_backend.emulators import dynpick as emu_dp
 from sim_backend.emulators.dynpick import DynPickEmulator
 from sim_backend.mjcf import build_model
 from sim_backend.world import SimWorld
-from tests.hal_contract import FloatArray, ForceTorqueSensorContract, state
+from tests.hal_contract import (
+    FloatArray,
+    ForceTorqueSensorContract,
+    check_a_stalled_reader_is_not_a_silent_sensor,
+    state,
+)
 
 
 @pytest.fixture(scope="module")
@@ -473,22 +478,7 @@ def test_a_stalled_poller_is_not_a_silent_sensor(emulator: DynPickEmulator) -> N
     # generous margins: the machine is shared, and only the order of events is under test
     sensor = DynPickSensor(emulator.port, stale_timeout_s=0.5)
     sensor.configure()
-    try:
-        # the poller thread stops looking at the port (as the host stalls it), frames wait
-        sensor._stop.set()
-        assert sensor._thread is not None
-        sensor._thread.join(1.0)
-        stopped = time.monotonic()
-        last = sensor.read().stamp_s
-        time.sleep(0.6)  # past the stale timeout, well within twice it
-        assert sensor.read().stamp_s == last  # the newest sample, its stamp unchanged
-        assert sensor.stalls_forgiven >= 1
-        # twice the stale timeout and the silence is the sensor's after all
-        time.sleep(max(0.0, stopped + 1.1 - time.monotonic()))
-        with pytest.raises(CommunicationError, match="no valid record"):
-            sensor.read()
-    finally:
-        sensor.close()
+    check_a_stalled_reader_is_not_a_silent_sensor(sensor, "no valid record")
 
 
 def test_bus_gone_is_a_named_error(emulator: DynPickEmulator) -> None:
