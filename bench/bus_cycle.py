@@ -11,15 +11,22 @@ Sync Read instruction, 14 status packets and the Sync Write.  protocols/README.m
 gives 3.22 ms at 1 Mbaud for 4-byte reads; the same arithmetic is printed as a cross-check.
 The ratio is limit / measured cycle (1.0: the wire is never idle); the target is >= 0.9.
 The driver's CPU time per cycle is the calling thread's (``time.thread_time``), so it leaves
-out the emulator's thread.  Medians are reported: the machines these run on are shared and
-their speed swings.
+out the emulator's thread (through a link, less what the emulator and the wait took).
+Medians are reported: the machines these run on are shared and their speed swings.
 
-Three placements of the emulator are measured.  In a thread of this process, the driver and
-the emulator share one interpreter lock: only one of them runs Python at a time, and every
-hand-off is a thread wake-up.  In a child process on the other CPU, as the servos are their
-own hardware, every hand-off crosses CPUs: on these virtual machines a pty round trip
-between CPUs takes about 110 µs, against about 20 µs on one CPU.  In a child process on this
-process's CPU: no shared lock and no cross-CPU wake-up.  By default this process is pinned
+Four placements of the emulator are measured.  Through a pty (three of them), every
+transaction takes two trips through the kernel's tty layer and its worker thread, 35-85 µs
+each on these virtual machines; the bare pty peer below (the same bytes and pacing, no
+protocol work) shows that floor.  In a thread of this process, the driver and the emulator
+also share one interpreter lock: only one of them runs Python at a time, and every hand-off
+is a thread wake-up.  In a child process on the other CPU, as the servos are their own
+hardware, every hand-off crosses CPUs: a pty round trip between CPUs takes about 110 µs,
+against about 20 µs on one CPU.  In a child process on this process's CPU: no shared lock
+and no cross-CPU wake-up.  The fourth goes through an in-process ``emu://`` port
+(:mod:`sim_backend.emulators.link`): the driver's write hands the bytes to the emulator in
+the driver's thread and its read waits for the same wire model's arrival time, so what is
+left over the wire time is the driver's own turnaround (its CPU there excludes the
+emulator's work and the wait, both counted by the link).  By default this process is pinned
 to one CPU while it measures, as a real-time host would pin its bus thread; ``--no-pin``
 measures without.
 
@@ -58,20 +65,29 @@ ROBOT = "small14"
 TARGET_RATIO = 0.9
 #: The bare peer's bytes: the 14-servo state Sync Read, its 14 replies, the goal Sync Write.
 PEER_REQUEST, PEER_REPLY, PEER_WRITE = 28, 14 * 21, 84
-#: Where the emulator runs: (own process, on this process's CPU, heading).
+#: Where the emulator runs: (own process, on this process's CPU, transport, heading).
 PLACEMENTS = (
     (
         True,
         False,
+        "pty",
         "emulator in its own process (on the other CPU), as the servos are their own hardware:",
     ),
     (
         True,
         True,
+        "pty",
         "emulator in its own process on this process's CPU (no shared interpreter lock, no "
         "cross-CPU wake-up):",
     ),
-    (False, False, "emulator in a thread of this process (one interpreter lock for both):"),
+    (False, False, "pty", "emulator in a thread of this process (one interpreter lock for both):"),
+    (
+        False,
+        False,
+        "link",
+        "emulator through an in-process emu:// port, answering in the driver's thread (the "
+        "same wire time, no operating system between):",
+    ),
 )
 
 
@@ -108,15 +124,19 @@ def dynamixel_cycle(
     pacing: bool = True,
     separate_process: bool = False,
     same_cpu: bool = False,
+    transport: str = "pty",
 ) -> dict[str, float]:
     """Measure ``cycles`` full 14-servo bus cycles at ``baud`` against the emulator, served
     from a thread of this process or (``separate_process``) from a child process, on a CPU
-    of its own or (``same_cpu``) on this process's CPU.
+    of its own or (``same_cpu``) on this process's CPU; or (``transport="link"``) through
+    an in-process ``emu://`` port, the emulator answering in this thread.
 
     Returns a dict of: ``baud``, ``servos``, ``cycles``, ``limit_ms`` (wire-time limit of one
     cycle), ``cycle_ms`` (median measured), ``cycle_mean_ms``, ``cycle_p90_ms``, ``rate_hz``
     (1 / median), ``limit_hz``, ``ratio`` (limit / median cycle), ``cpu_us`` (driver CPU per
-    cycle), ``retries`` (the driver's retries during the run: 0 on a healthy link).  With
+    cycle; through a link, this thread's CPU less what the emulator and the wait for the
+    wire took in it), ``retries`` (the driver's retries during the run: 0 on a healthy
+    link).  With
     ``pacing=False`` the emulator answers at once: the cycle is then what the driver and the
     emulator cost in software (and ``ratio`` is meaningless).
     """
@@ -128,7 +148,12 @@ def dynamixel_cycle(
     else:
         world = SimWorld(build_model(description), keyframe="home")
         emulator = DynamixelEmulator(
-            world, description, baud=baud, return_delay_time=0, pacing=pacing
+            world,
+            description,
+            baud=baud,
+            return_delay_time=0,
+            pacing=pacing,
+            transport=transport,
         )
         emulator.start()
         port = emulator.port
@@ -143,6 +168,8 @@ def dynamixel_cycle(
         retries0 = bus.stats.retries
         durations: list[float] = []
         faults = 0
+        link = emulator.link_stats if emulator is not None else None
+        not_driver0 = 0.0 if link is None else link.serve_cpu_s + link.wait_cpu_s
         cpu0 = time.thread_time()
         while len(durations) < cycles:
             t0 = time.perf_counter()
@@ -160,6 +187,8 @@ def dynamixel_cycle(
                 continue
             durations.append(time.perf_counter() - t0)
         cpu = time.thread_time() - cpu0
+        if link is not None:
+            cpu -= link.serve_cpu_s + link.wait_cpu_s - not_driver0
         limit = bus.cycle_wire_s()
         median = statistics.median(durations)
         return {
@@ -365,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{'bare pty peer':<20} {baud / 1e6:3.1f} Mbaud: limit {r['limit_ms']:.3f} ms, "
                 f"cycle {r['cycle_ms']:.3f} ms median, ratio {r['ratio']:.3f}"
             )
-        for separate, same_cpu, title in PLACEMENTS:
+        for separate, same_cpu, transport, title in PLACEMENTS:
             print(title)
             for baud in (1_000_000, 4_000_000):
                 for fast in (False, True) if args.fast_read else (False,):
@@ -374,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
                         "fast_read": fast,
                         "separate_process": separate,
                         "same_cpu": same_cpu,
+                        "transport": transport,
                     }
                     paced = best_of(args.repeat, baud, **kw)
                     software = best_of(args.repeat, baud, pacing=False, **kw)

@@ -44,8 +44,11 @@ _channels = itertools.count()
 @dataclass(frozen=True, slots=True)
 class EmulatedOptions:
     """Options of the emulated robot: physics step (s), seed of the random faults, whether the
-    emulators pace wire time, the faults to inject, and the factory Return Delay Time the
-    Dynamixel servos start with (2 µs units; the driver sets it to 0 at configure)."""
+    emulators pace wire time, the faults to inject, the factory Return Delay Time the
+    Dynamixel servos start with (2 µs units; the driver sets it to 0 at configure), and the
+    Dynamixel chain's transport: ``"pty"``, or ``"link"`` (an in-process ``emu://`` port,
+    for drivers in this process only: the same wire time without the operating system's
+    tty hops, see :mod:`sim_backend.emulators.link`)."""
 
     physics_dt_s: float = 0.001
     seed: int = 0
@@ -53,6 +56,7 @@ class EmulatedOptions:
     faults: tuple[FaultSpec, ...] = ()
     return_delay_time: int = 250
     max_tilt_deg: float = 45.0
+    servo_transport: str = "pty"
 
 
 @dataclass(slots=True)
@@ -207,6 +211,7 @@ def start_emulated(
             pacing=opts.pacing,
             return_delay_time=opts.return_delay_time,
             rng=rng,
+            transport=opts.servo_transport,
         )
     else:
         channel = f"emulated-mitcan-{os.getpid()}-{next(_channels)}"

@@ -1,4 +1,5 @@
-"""``drivers.dynamixel.bus.DynamixelBus`` against the emulator on a pty.
+"""``drivers.dynamixel.bus.DynamixelBus`` against the emulator on a pty and on an in-process
+``emu://`` link (the contract and every test on the ``rig`` fixture run on both).
 
 The HAL contract suite (``tests/hal_contract.py``) runs on it unchanged; then bad input (an
 unknown port, a wrong baud rate, a missing servo, a wrong model), bring-up checks (return
@@ -53,9 +54,11 @@ def make_bus(
     return DynamixelBus(emu.port, description, **options)  # type: ignore[arg-type]
 
 
-@pytest.fixture
-def rig(description: RobotDescription) -> Iterator[tuple[DynamixelEmulator, DynamixelBus]]:
-    emu = make_emulator(description)
+@pytest.fixture(params=["pty", "link"])
+def rig(
+    description: RobotDescription, request: pytest.FixtureRequest
+) -> Iterator[tuple[DynamixelEmulator, DynamixelBus]]:
+    emu = make_emulator(description, transport=request.param)
     bus = make_bus(emu, description)
     yield emu, bus
     bus.close()
@@ -81,14 +84,15 @@ def cycle(emu: DynamixelEmulator, bus: DynamixelBus, goal: FloatArray, seconds: 
 
 
 class TestDynamixelBusContract(ServoBusContract):
-    """The shared ServoBus suite, on the driver talking to 14 emulated XL430s."""
+    """The shared ServoBus suite, on the driver talking to 14 emulated XL430s (on a pty)."""
 
     goal_resolution_rad = TICK
     position_tolerance_rad = 0.01
+    transport = "pty"
 
     @pytest.fixture
     def bus(self, description: RobotDescription) -> Iterator[ServoBus]:
-        self.emulator = make_emulator(description)
+        self.emulator = make_emulator(description, transport=self.transport)
         bus = make_bus(self.emulator, description)
         yield bus
         bus.close()
@@ -105,6 +109,12 @@ class TestDynamixelBusContract(ServoBusContract):
     def observed_goal(self, bus: ServoBus) -> FloatArray | None:
         self.emulator.wait_idle()
         return self.emulator.goal_rad(bus.joint_names)
+
+
+class TestDynamixelBusContractOnLink(TestDynamixelBusContract):
+    """The same suite through an in-process ``emu://`` link (pyserial's generic path)."""
+
+    transport = "link"
 
 
 # ---------------------------------------------------------------------- readings and writes
@@ -236,8 +246,9 @@ def test_items_ping_and_reboot_need_the_right_state(
         bus.servo_id("J99")
 
 
-def test_scan_finds_every_servo(description: RobotDescription) -> None:
-    emu = make_emulator(description)
+@pytest.mark.parametrize("transport", ["pty", "link"])
+def test_scan_finds_every_servo(description: RobotDescription, transport: str) -> None:
+    emu = make_emulator(description, transport=transport)  # the link sees each rate set
     try:
         found = scan(emu.port, (57_600, BAUD), timeout_s=0.01)
         assert sorted(f.servo_id for f in found) == list(range(1, 15))
@@ -311,10 +322,11 @@ def test_unknown_port(description: RobotDescription) -> None:
         DynamixelBus("/dev/null", description, baud=12345)
 
 
+@pytest.mark.parametrize("transport", ["pty", "link"])
 def test_wrong_baud_rate_names_the_port_and_suggests_a_scan(
-    description: RobotDescription,
+    description: RobotDescription, transport: str
 ) -> None:
-    emu = make_emulator(description)  # servos at 1 Mbaud
+    emu = make_emulator(description, transport=transport)  # servos at 1 Mbaud
     bus = make_bus(emu, description, baud=57_600)
     try:
         with pytest.raises(CommunicationError) as info:
@@ -549,6 +561,10 @@ def test_bench_cycle_is_never_faster_than_the_wire() -> None:
     # the emulator in a child process on this process's CPU paces the same wire
     r = bench.dynamixel_cycle(BAUD, cycles=30, warmup=5, separate_process=True, same_cpu=True)
     assert r["cycle_ms"] >= 0.999 * r["limit_ms"] and r["retries"] >= 0.0
+    # through the in-process link: the same wire, and the driver's CPU without the emulator's
+    r = bench.dynamixel_cycle(BAUD, cycles=30, warmup=5, transport="link")
+    assert r["cycle_ms"] >= 0.999 * r["limit_ms"] and 0.0 < r["ratio"] <= 1.001
+    assert 0.0 < r["cpu_us"] < 0.5 * r["cycle_ms"] * 1e3
     # the bare peer paces the same bytes: never faster than the wire either
     peer = bench.bare_peer_cycle(BAUD, cycles=30, warmup=5)
     assert peer["limit_ms"] == pytest.approx(r["limit_ms"])

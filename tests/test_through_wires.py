@@ -61,16 +61,34 @@ def _scenario_operator(name: str, params: ControllerParams) -> tuple[OperatorPro
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["push_forward", "push_then_pull"])
-@pytest.mark.parametrize("hardware", ["emulated-dynamixel", "emulated-mitcan"])
+@pytest.mark.parametrize(
+    ("hardware", "transport"),
+    [
+        ("emulated-dynamixel", "pty"),
+        ("emulated-dynamixel", "link"),  # the servo chain on an in-process emu:// port
+        ("emulated-mitcan", "pty"),
+    ],
+)
 def test_scenario_through_the_wires_steps_like_the_direct_sim(
-    scenario: str, hardware: str, small14: RobotDescription, params: ControllerParams
+    scenario: str,
+    hardware: str,
+    transport: str,
+    small14: RobotDescription,
+    params: ControllerParams,
 ) -> None:
     import numpy as np
 
     operator, duration = _scenario_operator(scenario, params)
     direct = session.run_sim_session(small14, params, operator, duration, DT)
     wired = session.run_emulated_session(
-        small14, params, patient(hardware), operator, duration, DT, ft_timeout_s=1.0
+        small14,
+        params,
+        patient(hardware),
+        operator,
+        duration,
+        DT,
+        options=EmulatedOptions(servo_transport=transport),
+        ft_timeout_s=1.0,
     )
     assert direct.fault is None and direct.fell is None
     assert wired.fault is None, wired.fault

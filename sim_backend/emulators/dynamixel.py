@@ -41,12 +41,18 @@ Not emulated: Indirect Address redirection (the items are plain storage), Bus Wa
 secondary (shadow) ID, Protocol 1.0, operating modes other than position (the value is kept,
 the servo still holds position), voltage errors.
 
-Threading: the emulator serves the pty from its reader thread while the caller's thread steps
-the physics.  Every access to the world goes through :attr:`DynamixelEmulator.lock`; step the
-world with :meth:`DynamixelEmulator.step` (which holds it and runs each servo's position loop
-every ``servo_period_s``), or hold ``emulator.lock`` yourself while calling
-``world.step()`` (the servos then only update their goals at the next :meth:`step`).  Never
-hold the lock while waiting for the emulator to answer (the reader thread needs it).
+Transport: a pty by default (:class:`~sim_backend.emulators.pty.PtyPort`); with
+``transport="link"`` an in-process ``emu://`` URL (:class:`~sim_backend.emulators.link.
+SerialLink`), the same bytes and wire time with no operating system between host and servos.
+
+Threading: the emulator serves the pty from its reader thread (a link: the host's thread, in
+its write) while the caller's thread steps the physics.  Every access to the world goes
+through :attr:`DynamixelEmulator.lock`; step the world with :meth:`DynamixelEmulator.step`
+(which holds it and runs each servo's position loop every ``servo_period_s``), or hold
+``emulator.lock`` yourself while calling ``world.step()`` (the servos then only update their
+goals at the next :meth:`step`).  Never
+hold the lock while waiting for the emulator to answer through a pty (the reader thread
+needs it).
 
 Fault injection (seeded with the caller's ``numpy.random.Generator``): corrupted CRCs at a
 rate, dropped replies (at a rate, or all replies to the next N instructions), late replies,
@@ -72,6 +78,7 @@ from robot_runtime.description import RobotDescription
 from robot_runtime.errors import HalError
 from robot_runtime.hal import Lifecycle
 from sim_backend.devices import ERROR_OVERLOAD, SimServoBus, SimServoGroup
+from sim_backend.emulators.link import LinkStats, SerialLink
 from sim_backend.emulators.pty import PtyPort
 from sim_backend.world import SimWorld
 
@@ -674,6 +681,10 @@ class DynamixelEmulator:
         return_delay_time: Return Delay Time register at start (2 µs units; factory 250).
         status_return_level: Status Return Level at start.
         pacing: sleep for the wire time before answering (False: answer at once).
+        transport: ``"pty"`` (a pseudo-terminal: any process, any client that opens a
+            device path) or ``"link"`` (an in-process ``emu://`` URL for pyserial, answered
+            in the host's own thread with no operating system between: see
+            :mod:`sim_backend.emulators.link`).
         servo_period_s: how often :meth:`step` runs each servo's position loop (s).
         boot_time_s: how long a servo stays silent after Reboot or Factory Reset (s).
         rng: seeded generator for the random faults (needed for a non-zero rate).
@@ -693,6 +704,7 @@ class DynamixelEmulator:
         return_delay_time: int = 250,
         status_return_level: int = 2,
         pacing: bool = True,
+        transport: str = "pty",
         servo_period_s: float = 0.002,
         boot_time_s: float = 0.05,
         rng: np.random.Generator | None = None,
@@ -713,6 +725,8 @@ class DynamixelEmulator:
             )
         if not 0 <= return_delay_time <= 254 or not 0 <= status_return_level <= 2:
             raise ValueError(f"{name}: return_delay_time 0..254, status_return_level 0..2")
+        if transport not in ("pty", "link"):
+            raise ValueError(f"{name}: transport 'pty' or 'link', got {transport!r}")
         self.world = world
         self.description = description
         self.name = name
@@ -764,18 +778,28 @@ class DynamixelEmulator:
             self._snapshot()
             for servo in self._servos:
                 self._boot_goal(servo)
-        self._pty = PtyPort(self._on_bytes, name=name)
+        self._line: PtyPort | SerialLink
+        if transport == "pty":
+            self._line = PtyPort(self._on_bytes, name=name)
+        else:
+            self._line = SerialLink(self._on_bytes, name=name)
 
     # ------------------------------------------------------------------ life
 
     @property
     def port(self) -> str:
-        """The pty slave path: the host's port (pyserial URL or SDK port name)."""
-        return self._pty.path
+        """The host's port: the pty slave's path (a pyserial URL or an SDK port name), or
+        with ``transport="link"`` the ``emu://`` URL (pyserial in this process only)."""
+        return self._line.path
+
+    @property
+    def link_stats(self) -> LinkStats | None:
+        """What the host's thread spent on the in-process link (None on a pty)."""
+        return self._line.stats if isinstance(self._line, SerialLink) else None
 
     def start(self) -> DynamixelEmulator:
         """Start serving the pty; returns self."""
-        self._pty.start()
+        self._line.start()
         return self
 
     def close(self) -> None:
@@ -784,7 +808,7 @@ class DynamixelEmulator:
         Raises:
             BaseException: whatever stopped the serving thread (an emulator bug).
         """
-        self._pty.close()
+        self._line.close()
 
     def __enter__(self) -> DynamixelEmulator:
         return self.start()
@@ -816,7 +840,7 @@ class DynamixelEmulator:
         deadline = now + timeout_s
         quiet_since = now
         while now < deadline:
-            if not self._pty.idle():
+            if not self._line.idle():
                 quiet_since = now
             elif now - quiet_since >= quiet_s:
                 return True
@@ -939,8 +963,9 @@ class DynamixelEmulator:
         self._faults.silent = silent
 
     def close_port(self) -> None:
-        """The bus is gone: close the pty's master, the host's next I/O fails."""
-        self._pty.close_master()
+        """The bus is gone: close the pty's master (hang the link up); the host's next I/O
+        fails."""
+        self._line.close_master()
 
     # ------------------------------------------------------------------ serving
 
@@ -952,7 +977,7 @@ class DynamixelEmulator:
         if faults.silent:
             self._parser.reset()
             return
-        baud = self._pty.host_baud() or 0
+        baud = self._line.host_baud() or 0
         if not any(s.baud == baud for s in self._servos):
             # Framing garbage for every servo: nobody understands a host at this rate.
             self.stats.wrong_baud_chunks += 1
@@ -1026,26 +1051,9 @@ class DynamixelEmulator:
             return
         if late:
             self.stats.late_replies += 1
-            timer = threading.Timer(faults.late_s, self._pty.write, (bytes(out),))
-            timer.daemon = True
-            timer.start()
+            self._line.send_later(bytes(out), faults.late_s)
             return
-        if self.pacing:
-            self._sleep_until(t)
-        self._pty.write(bytes(out))
-
-    @staticmethod
-    def _sleep_until(t: float) -> None:
-        while True:
-            left = t - time.perf_counter()
-            if left <= 0.0:
-                return
-            if left > 150e-6:
-                time.sleep(left - 100e-6)
-            else:
-                while time.perf_counter() < t:
-                    pass
-                return
+        self._line.send_at(bytes(out), t if self.pacing else 0.0)
 
     # ------------------------------------------------------------------ instructions
 

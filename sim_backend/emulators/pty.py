@@ -42,6 +42,20 @@ _TCGETS2 = 0x802C542A
 _TERMIOS2 = struct.Struct("4I B 19s 2I")
 
 
+def sleep_until(t: float) -> None:
+    """Return at :func:`time.perf_counter` time ``t``: sleep to 100 µs before it, then spin."""
+    while True:
+        left = t - time.perf_counter()
+        if left <= 0.0:
+            return
+        if left > 150e-6:
+            time.sleep(left - 100e-6)
+        else:
+            while time.perf_counter() < t:
+                pass
+            return
+
+
 class PtyPort:
     """A raw pty pair whose master is served by a reader thread.
 
@@ -124,6 +138,23 @@ class PtyPort:
                 except OSError:
                     return False
                 view = view[n:]
+        return True
+
+    def send_at(self, data: bytes, due_s: float) -> bool:
+        """Write ``data`` to the host at :func:`time.perf_counter` time ``due_s``: this thread
+        sleeps, then spins the last 100 µs (a pty delivers at once; the caller's wire model
+        says when the last byte arrives).  False if the master is closed."""
+        sleep_until(due_s)
+        return self.write(data)
+
+    def send_later(self, data: bytes, delay_s: float) -> bool:
+        """Write ``data`` ``delay_s`` from now, from a timer thread (this one goes on
+        serving).  False if the master is already closed."""
+        if not self._master_open:
+            return False
+        timer = threading.Timer(delay_s, self.write, (bytes(data),))
+        timer.daemon = True
+        timer.start()
         return True
 
     def idle(self) -> bool:
