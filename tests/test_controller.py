@@ -6,6 +6,7 @@ state, a continuity, a direction), not a number recorded from a run.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -180,6 +181,52 @@ def test_minimise_finds_a_local_minimum(
             xs + r * math.cos(a), zs + r * math.sin(a), xa0, xa1, xzd, mid, xe, ze, *force, pose
         )[0]
         assert u >= u0
+
+
+@settings(
+    max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(offset=offsets, force=forces, iterations=st.integers(1, 40))
+def test_minimise_never_raises_u(
+    paper_model: SagittalModel,
+    paper_params: ControllerParams,
+    offset: tuple[float, float],
+    force: tuple[float, float, float],
+    iterations: int,
+) -> None:
+    """One more iteration never gives a higher U, the edge of the reach included."""
+    reachable_offset(paper_model, offset)
+    ctrl = PaperController(paper_model, paper_params)
+    xa0, xa1 = ctrl.feet
+    mid = 0.5 * (xa0 + xa1)
+    xzd = hull_centre(paper_model, xa0, xa1)
+    xe, ze = mid + offset[0], paper_params.shoulder_height + offset[1]
+    args = (xa0, xa1, xzd, mid, xe, ze, *force)
+    u_k = ctrl.minimise(mid, 1.36, *args, iterations=iterations)[0]
+    u_next = ctrl.minimise(mid, 1.36, *args, iterations=iterations + 1)[0]
+    assert u_next <= u_k
+
+
+def test_minimise_at_the_edge_of_reach_does_not_cycle(
+    paper_model: SagittalModel, paper_params: ControllerParams
+) -> None:
+    """Found by the property test above: a tip 0.95 m out, pulled by 41 N, puts the optimum at
+    the edge of the arm's reach, where U bends sharply.  Undamped Gauss-Newton steps there
+    overshot into a cycle: after 7 iterations U was 7.75, after 8 it was 13.7 (the shoulder
+    7 cm away), so U_m of Eq. 8 jumped from tick to tick."""
+    ctrl = PaperController(paper_model, paper_params)
+    xa0, xa1 = ctrl.feet
+    mid = 0.5 * (xa0 + xa1)
+    args = (xa0, xa1, hull_centre(paper_model, xa0, xa1), mid, mid + 0.95)
+    args += (paper_params.shoulder_height + 0.0065, 41.0, 2.0, 3.0)
+    us, xs = [], []
+    for k in range(1, 60):
+        u, x, _ = ctrl.minimise(mid, 1.36, *args, iterations=k)
+        us.append(u)
+        xs.append(x)
+    assert all(b <= a for a, b in itertools.pairwise(us))
+    assert max(us[10:]) - min(us) < 0.01  # settled near the optimum (7.7427)
+    assert max(xs[10:]) - min(xs[10:]) < 0.003  # no jumps of the shoulder (m)
 
 
 def test_eq7_alone_converges_to_r_sd(

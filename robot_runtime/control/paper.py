@@ -297,30 +297,37 @@ class PaperController:
         """Minimise U over the shoulder position for a double-support stance (Gauss-Newton).
 
         Starts at ``(xs, zs)``; stops after ``iterations`` or when the step is below ``tol``
-        metres.  Returns ``(U, x_s, z_s)`` where U is the value at the last point evaluated
-        (the start of the last iteration).  A step that leaves the reachable set is halved.
+        metres.  Returns ``(U, x_s, z_s)``, U being the value at the returned point.  A step
+        that leaves the reachable set, or does not lower U, is halved (up to 8 times; then
+        the point stays).  The descent check matters at the edge of the arm's reach, where U
+        bends sharply: undamped Gauss-Newton steps there overshoot into a cycle whose iterate
+        (and so U_m of Eq. 8) jumps from tick to tick.
 
         Raises:
             UnreachablePoseError: the start point itself is unreachable.
         """
         pose = self._scratch
-        u = math.inf
+        u, _, _, _, gx, gz, hxx, hxz, hzz = self.u_and_gradient(
+            xs, zs, xa0, xa1, xzd, rbs_x, xe, ze, fx, fz, my, pose
+        )
         for _ in range(iterations):
-            u, _, _, _, gx, gz, hxx, hxz, hzz = self.u_and_gradient(
-                xs, zs, xa0, xa1, xzd, rbs_x, xe, ze, fx, fz, my, pose
-            )
             det = hxx * hzz - hxz * hxz
             dx = -(hzz * gx - hxz * gz) / det
             dz = -(hxx * gz - hxz * gx) / det
             for _ in range(8):
                 if self._reachable(xs + dx, zs + dz, xa0, xa1, xe, ze):
-                    break
+                    un, _, _, _, gxn, gzn, hxxn, hxzn, hzzn = self.u_and_gradient(
+                        xs + dx, zs + dz, xa0, xa1, xzd, rbs_x, xe, ze, fx, fz, my, pose
+                    )
+                    if un <= u:
+                        break
                 dx *= 0.5
                 dz *= 0.5
             else:
                 break
             xs += dx
             zs += dz
+            u, gx, gz, hxx, hxz, hzz = un, gxn, gzn, hxxn, hxzn, hzzn
             if dx * dx + dz * dz < tol * tol:
                 break
         return u, xs, zs
