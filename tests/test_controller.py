@@ -217,11 +217,11 @@ def test_minimise_at_the_edge_of_reach_does_not_cycle(
     ctrl = PaperController(paper_model, paper_params)
     xa0, xa1 = ctrl.feet
     mid = 0.5 * (xa0 + xa1)
-    args = (xa0, xa1, hull_centre(paper_model, xa0, xa1), mid, mid + 0.95)
-    args += (paper_params.shoulder_height + 0.0065, 41.0, 2.0, 3.0)
+    xzd = hull_centre(paper_model, xa0, xa1)
+    xe, ze = mid + 0.95, paper_params.shoulder_height + 0.0065
     us, xs = [], []
     for k in range(1, 60):
-        u, x, _ = ctrl.minimise(mid, 1.36, *args, iterations=k)
+        u, x, _ = ctrl.minimise(mid, 1.36, xa0, xa1, xzd, mid, xe, ze, 41.0, 2.0, 3.0, k)
         us.append(u)
         xs.append(x)
     assert all(b <= a for a, b in itertools.pairwise(us))
