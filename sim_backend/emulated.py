@@ -304,11 +304,8 @@ def _schedule_faults(
                 robot._pending[-1].done = True
         elif f.kind == "late":
             assert f.joint is not None
-            if isinstance(servo, DynamixelEmulator):
-                robot._pending.append(_Pending(f.at_s, lambda: servo.delay_next(10**9, 0.004)))
-            else:
-                joint = f.joint
-                robot._pending.append(_Pending(f.at_s, lambda j=joint: servo.set_late(j, 0.004)))
+            joint = f.joint
+            robot._pending.append(_Pending(f.at_s, lambda j=joint: servo.set_late(j, 0.004)))
         elif f.kind == "crc":
             if isinstance(servo, DynamixelEmulator):
                 rate = f.rate

@@ -487,6 +487,28 @@ def test_port_gone(rig: tuple[DynamixelEmulator, DynamixelBus]) -> None:
     assert state(bus) is Lifecycle.UNCONFIGURED
 
 
+def test_port_gone_during_a_poll_is_named_as_gone(
+    rig: tuple[DynamixelEmulator, DynamixelBus], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A poll (voltage, temperature, error status) may fail and leave the last values; the
+    port failing under it is not that: the read says the port failed, not later that it is
+    "not open" (which loses the reason)."""
+    emu, bus = rig
+    bus.configure()
+    bus.activate()
+    poll_block = bus._read_block
+
+    def the_adapter_goes(*args: object, **kwargs: object) -> dict[int, bytes]:
+        emu.close_port()
+        return poll_block(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(bus, "_read_block", the_adapter_goes)
+    monkeypatch.setattr(bus, "_poll_period", 1)  # poll on the next read
+    with pytest.raises(CommunicationError, match=r"failed \(adapter gone\?\)"):
+        bus.read()
+    assert state(bus) is Lifecycle.FAULT
+
+
 def test_overheat_is_named_and_recovered_by_reboot(
     rig: tuple[DynamixelEmulator, DynamixelBus],
 ) -> None:

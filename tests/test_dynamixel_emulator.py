@@ -590,6 +590,38 @@ def test_dropped_late_missing_and_silent(raw: Raw, emulator: DynamixelEmulator) 
     assert raw.one(codec.ping(1)).error == 0
 
 
+def test_a_late_servo_holds_up_the_chain_behind_it(raw: Raw, emulator: DynamixelEmulator) -> None:
+    """``late:J2``: servo 2 answers 50 ms late; in a Sync Read servo 1 is on time and 3..14,
+    which answer after 2 on the daisy chain, are late with it; a ping of 5 is on time."""
+    emulator.set_late("J2", 0.05)
+    packet = codec.sync_read(132, 4, ALL_IDS)
+    t0 = time.perf_counter()
+    first = raw.ask(packet, n=1)
+    t_first = time.perf_counter() - t0
+    stream = PacketStream()
+    stream.feed(raw.last[len(codec.status(1, 0, bytes(4))) :])  # what came after servo 1's
+    rest: list[StatusPacket] = []
+    while len(rest) < 13 and time.perf_counter() - t0 < 1.0:
+        stream.feed(raw.ser.read(raw.ser.in_waiting or 1))
+        while (p := stream.next_packet()) is not None:
+            rest.append(StatusPacket.from_packet(p))
+    t_rest = time.perf_counter() - t0
+    assert [r.id for r in first] == [1] and [r.id for r in rest] == list(range(2, 15))
+    assert t_first < 0.05 <= t_rest
+    t0 = time.perf_counter()
+    assert raw.one(codec.ping(5)).id == 5
+    assert time.perf_counter() - t0 < 0.05
+    assert emulator.stats.late_replies == 1
+    emulator.set_late("J2", 0.0)
+    t0 = time.perf_counter()
+    assert len(raw.ask(packet, n=14)) == 14
+    assert time.perf_counter() - t0 < 0.05
+    with pytest.raises(ValueError, match="delay must be >= 0 s"):
+        emulator.set_late("J2", -1.0)
+    with pytest.raises(ValueError, match="J99"):
+        emulator.set_late("J99", 0.01)
+
+
 def test_bus_gone_closes_the_pty(raw: Raw, emulator: DynamixelEmulator) -> None:
     emulator.close_port()
     with pytest.raises(serial.SerialException):

@@ -814,6 +814,8 @@ class DynamixelBus(ServoBus):
                     if flags[sid][0]:
                         self._alerts.add(sid)
         except CommunicationError:
+            if self._port is None:
+                raise  # the port itself failed (and is closed): never a degraded poll
             # Degraded: the last values stay; many failures in a row is a fault.
             self.stats.poll_failures += 1
             self._poll_failures_in_row += 1

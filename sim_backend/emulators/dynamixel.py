@@ -659,6 +659,8 @@ class _Faults:
     drop_transactions: int = 0
     late_s: float = 0.0
     late_count: int = 0
+    late_servo: _Servo | None = None
+    late_servo_s: float = 0.0
     silent: bool = False
     scheduled: list[_Schedule] = field(default_factory=list)
 
@@ -834,10 +836,18 @@ class DynamixelEmulator:
     def wait_idle(self, timeout_s: float = 0.5, quiet_s: float = 0.002) -> bool:
         """Wait until every byte the host wrote has been taken and answered (a Sync Write
         has no reply: call this before looking at what it did).  The kernel hands the host's
-        bytes to the pty master asynchronously, so "idle" must hold for ``quiet_s``.
+        bytes to the pty master asynchronously, so "idle" must hold for ``quiet_s`` (a link
+        needs no quiet time).
         Returns False on timeout."""
         now = time.perf_counter()
         deadline = now + timeout_s
+        if isinstance(self._line, SerialLink):
+            # a link serves each write before it returns: only a host thread still in one
+            while not self._line.idle():
+                if time.perf_counter() >= deadline:
+                    return False
+                time.sleep(0.0002)
+            return True
         quiet_since = now
         while now < deadline:
             if not self._line.idle():
@@ -914,6 +924,21 @@ class DynamixelEmulator:
         """Send the replies to the next ``transactions`` instructions ``delay_s`` late."""
         self._faults.late_count = transactions
         self._faults.late_s = delay_s
+
+    def set_late(self, joint: str, delay_s: float) -> None:
+        """From now on the joint's servo answers ``delay_s`` late (0: on time).  The servos
+        after it in a group read answer when its reply ends, as on the daisy chain, so they
+        are late too; those before it are not.
+
+        Raises:
+            ValueError: an unknown joint, or a delay that is negative or not finite.
+        """
+        if not (math.isfinite(delay_s) and delay_s >= 0.0):
+            raise ValueError(f"{self.name}: delay must be >= 0 s, got {delay_s}")
+        servo = self._by_joint(joint)
+        with self.lock:
+            self._faults.late_servo = servo if delay_s > 0.0 else None
+            self._faults.late_servo_s = delay_s
 
     def remove_servo(self, servo_id: int) -> None:
         """The servo stops existing on the bus (unplugged): it never answers."""
@@ -1033,7 +1058,8 @@ class DynamixelEmulator:
         if late:
             faults.late_count -= 1
         out = bytearray()
-        t = end
+        held = bytearray()  # the late servo's reply and those after it
+        on_time_end = t = end
         rng = self._rng
         for servo, packet in replies:
             if rng is not None and faults.drop_rate > 0.0 and rng.random() < faults.drop_rate:
@@ -1044,16 +1070,29 @@ class DynamixelEmulator:
                 self.stats.corrupted_replies += 1
             # each servo waits its Return Delay Time after the wire goes quiet
             t += servo.return_delay_s + len(packet) * byte_s
-            out += packet
+            if held or servo is faults.late_servo:
+                held += packet
+            else:
+                out += packet
+                on_time_end = t
             self.stats.status_packets += 1
         self._wire_free = max(self._wire_free, t)
+        if late:
+            out += held
+            held = bytearray()
+            on_time_end = t
+        if held:
+            self.stats.late_replies += 1
+            self._line.send_later(
+                bytes(held), max(0.0, t + faults.late_servo_s - time.perf_counter())
+            )
         if not out:
             return
         if late:
             self.stats.late_replies += 1
-            self._line.send_later(bytes(out), faults.late_s)
+            self._line.send_later(bytes(out), max(0.0, t + faults.late_s - time.perf_counter()))
             return
-        self._line.send_at(bytes(out), t if self.pacing else 0.0)
+        self._line.send_at(bytes(out), on_time_end if self.pacing else 0.0)
 
     # ------------------------------------------------------------------ instructions
 
