@@ -4,6 +4,7 @@ and every injected fault ending in a named error or a defined degraded state."""
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import itertools
 import math
@@ -360,7 +361,7 @@ def test_dropped_and_late_replies_are_retried(rig: Rig) -> None:
 def test_a_host_stall_in_a_wait_is_not_a_silent_actuator(
     small14_model: mujoco.MjModel, small14: RobotDescription, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    rig = Rig(small14_model, small14, retries=0, reply_timeout_ms=10.0)
+    rig = Rig(small14_model, small14, retries=0, reply_timeout_ms=50.0)
     try:
         rig.bus.configure()
         rig.bus.activate()
@@ -368,21 +369,32 @@ def test_a_host_stall_in_a_wait_is_not_a_silent_actuator(
         can_bus = rig.bus._bus
         assert can_bus is not None
         recv = can_bus.recv
-        stalls = [0.15]  # the next wait's thread is descheduled 150 ms past its timeout
+        # the next wait's thread is descheduled 150 ms past its timeout; with ``hold`` the
+        # emulator is held too (nothing is answered during the stall)
+        stalls: list[tuple[float, bool]] = [(0.15, False)]
 
         def stalled_recv(timeout: float | None = None) -> object:
             if stalls and timeout:
-                time.sleep(timeout + stalls.pop())
-                return None  # the replies are queued, the thread has not looked yet
+                stall, hold = stalls.pop()
+                with rig.emu.lock if hold else contextlib.nullcontext():
+                    time.sleep(timeout + stall)
+                return None  # this thread has not looked yet
             return recv(timeout)
 
         monkeypatch.setattr(can_bus, "recv", stalled_recv)
-        sent = rig.bus.write(goal)  # no retry left: only the grace can save it
+        # the replies came during the stall: they are queued, and answered in time
+        sent = rig.bus.write(goal)  # no retry left
+        np.testing.assert_allclose(sent, goal, atol=LSB)
+        assert rig.bus.stats.host_stalls == 0 and rig.bus.stats.retries == 0
+        # the actuators were stalled with this thread: nothing is queued when it looks, and
+        # only the grace (one more timeout) can save the transaction
+        stalls.append((0.15, True))
+        sent = rig.bus.write(goal)
         np.testing.assert_allclose(sent, goal, atol=LSB)
         assert rig.bus.stats.host_stalls == 1 and rig.bus.stats.retries == 0
         # an actuator that is really silent is still named after that one grace
         rig.emu.set_missing("J5")
-        stalls.append(0.15)
+        stalls.append((0.15, True))
         with pytest.raises(CommunicationError, match=r"J5"):
             rig.bus.write(goal)
         assert rig.bus.stats.host_stalls == 2

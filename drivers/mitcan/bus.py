@@ -8,11 +8,12 @@ Transactions.  Every operation sends one frame per actuator and collects one rep
 actuator, matched by the id in byte 0 (never by arbitration id).  Replies still missing after
 ``reply_timeout_ms`` are asked for again by re-sending their frames, at most ``retries``
 times; then :class:`~robot_runtime.errors.CommunicationError` names the channel, the CAN ids
-and the joints that stayed silent.  The timeout is the actuators' time, not the host's: a
-wait this thread looks at more than :data:`HOST_STALL_S` past its deadline (the host
+and the joints that stayed silent.  The timeout is the actuators' time, not the host's: at
+the deadline the replies already received are taken first, however late this thread looks;
+then a wait this thread looks at more than :data:`HOST_STALL_S` past its deadline (the host
 descheduled it) waits one more ``reply_timeout_ms`` before anything is resent.  Frames that
-are not valid replies (wrong length, unknown
-id, unknown error code, extended/remote/error frames) are discarded and counted
+are not valid replies (wrong length, unknown id, unknown error code, extended/remote/error
+frames) are discarded and counted
 (:attr:`MitCanBus.stats`): a corrupted reply costs a retry, never a wrong value.  Replies left
 over from an earlier transaction are discarded before the next one starts.
 
@@ -377,19 +378,26 @@ class MitCanBus(ServoBus):
             except _LINK_ERRORS as exc:
                 raise self._link_error(what, exc) from exc
             deadline = time.monotonic() + timeout_s
-            graced = False
+            graced = late = drained = False
             while pending:
                 now = time.monotonic()
                 left = deadline - now
                 if left <= 0.0:
-                    if graced or -left <= HOST_STALL_S:
+                    if not drained:
+                        # past the deadline: first take what is queued (waits of 0), for
+                        # a reply that arrived answered in time, however late this looks
+                        late, left = True, 0.0
+                    elif graced or now - deadline <= HOST_STALL_S:
                         break
-                    # this thread ran far past its deadline: the host stalled it (and the
-                    # replies may be queued behind the stall); one more wait, nothing resent
-                    graced = True
-                    stats.host_stalls += 1
-                    deadline = now + timeout_s
-                    left = timeout_s
+                    else:
+                        # this thread ran far past its deadline: the host stalled it (the
+                        # replies may still come behind the stall); one more wait, nothing
+                        # resent
+                        graced = True
+                        stats.host_stalls += 1
+                        deadline = now + timeout_s
+                        left = timeout_s
+                        late = drained = False
                 try:
                     msg = bus.recv(left)
                 except ValueError as exc:  # an adapter line that is not a frame
@@ -399,7 +407,8 @@ class MitCanBus(ServoBus):
                 except _LINK_ERRORS as exc:
                     raise self._link_error(what, exc) from exc
                 if msg is None:
-                    continue  # the wait ran out: the deadline is looked at again
+                    drained = late  # the wait ran out (past the deadline: nothing queued)
+                    continue
                 i = self._accept(msg)
                 if i >= 0 and not answered[i]:
                     answered[i] = True
