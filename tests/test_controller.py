@@ -84,6 +84,18 @@ def hull_centre(m: SagittalModel, xa: float, xb: float) -> float:
     return 0.5 * (lo + hi)
 
 
+def stance_case(
+    m: SagittalModel, params: ControllerParams, offset: tuple[float, float]
+) -> tuple[PaperController, float, float, float, float, float, float]:
+    """The controller in its initial double support, with ``(xa0, xa1, xzd, mid, xe, ze)``
+    (m, stance frame) for a tip ``offset`` (m) from the ankles' midpoint at shoulder height."""
+    ctrl = PaperController(m, params)
+    xa0, xa1 = ctrl.feet
+    mid = 0.5 * (xa0 + xa1)
+    xe, ze = mid + offset[0], params.shoulder_height + offset[1]
+    return ctrl, xa0, xa1, hull_centre(m, xa0, xa1), mid, xe, ze
+
+
 # shoulder (x, z) in the stance frame, tip offset, force
 shoulders = st.tuples(st.floats(-0.35, 0.15), st.floats(1.28, 1.42))
 offsets = st.tuples(st.floats(0.6, 0.95), st.floats(-0.2, 0.2))
@@ -159,11 +171,7 @@ def test_minimise_finds_a_local_minimum(
     seed: int,
 ) -> None:
     reachable_offset(paper_model, offset)
-    ctrl = PaperController(paper_model, paper_params)
-    xa0, xa1 = ctrl.feet
-    mid = 0.5 * (xa0 + xa1)
-    xzd = hull_centre(paper_model, xa0, xa1)
-    xe, ze = mid + offset[0], paper_params.shoulder_height + offset[1]
+    ctrl, xa0, xa1, xzd, mid, xe, ze = stance_case(paper_model, paper_params, offset)
     _, xs, zs = ctrl.minimise(mid, 1.36, xa0, xa1, xzd, mid, xe, ze, *force, iterations=100)
     # the minimiser stops at the edge of the reachable set; this test is about interior optima
     m = paper_model
@@ -196,11 +204,7 @@ def test_minimise_never_raises_u(
 ) -> None:
     """One more iteration never gives a higher U, the edge of the reach included."""
     reachable_offset(paper_model, offset)
-    ctrl = PaperController(paper_model, paper_params)
-    xa0, xa1 = ctrl.feet
-    mid = 0.5 * (xa0 + xa1)
-    xzd = hull_centre(paper_model, xa0, xa1)
-    xe, ze = mid + offset[0], paper_params.shoulder_height + offset[1]
+    ctrl, xa0, xa1, xzd, mid, xe, ze = stance_case(paper_model, paper_params, offset)
     args = (xa0, xa1, xzd, mid, xe, ze, *force)
     u_k = ctrl.minimise(mid, 1.36, *args, iterations=iterations)[0]
     u_next = ctrl.minimise(mid, 1.36, *args, iterations=iterations + 1)[0]
@@ -214,11 +218,7 @@ def test_minimise_at_the_edge_of_reach_does_not_cycle(
     the edge of the arm's reach, where U bends sharply.  Undamped Gauss-Newton steps there
     overshot into a cycle: after 7 iterations U was 7.75, after 8 it was 13.7 (the shoulder
     7 cm away), so U_m of Eq. 8 jumped from tick to tick."""
-    ctrl = PaperController(paper_model, paper_params)
-    xa0, xa1 = ctrl.feet
-    mid = 0.5 * (xa0 + xa1)
-    xzd = hull_centre(paper_model, xa0, xa1)
-    xe, ze = mid + 0.95, paper_params.shoulder_height + 0.0065
+    ctrl, xa0, xa1, xzd, mid, xe, ze = stance_case(paper_model, paper_params, (0.95, 0.0065))
     us, xs = [], []
     for k in range(1, 60):
         u, x, _ = ctrl.minimise(mid, 1.36, xa0, xa1, xzd, mid, xe, ze, 41.0, 2.0, 3.0, k)

@@ -50,9 +50,8 @@ its write) while the caller's thread steps the physics.  Every access to the wor
 through :attr:`DynamixelEmulator.lock`; step the world with :meth:`DynamixelEmulator.step`
 (which holds it and runs each servo's position loop every ``servo_period_s``), or hold
 ``emulator.lock`` yourself while calling ``world.step()`` (the servos then only update their
-goals at the next :meth:`step`).  Never
-hold the lock while waiting for the emulator to answer through a pty (the reader thread
-needs it).
+goals at the next :meth:`step`).  Never hold the lock while waiting for the emulator to
+answer through a pty (the reader thread needs it).
 
 Fault injection (seeded with the caller's ``numpy.random.Generator``): corrupted CRCs at a
 rate, dropped replies (at a rate, or all replies to the next N instructions), late replies,
@@ -63,7 +62,6 @@ the bus gone (stop answering, or close the pty).
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import math
 import struct
 import threading
@@ -80,6 +78,7 @@ from robot_runtime.hal import Lifecycle
 from sim_backend.devices import ERROR_OVERLOAD, SimServoBus, SimServoGroup
 from sim_backend.emulators.link import LinkStats, SerialLink
 from sim_backend.emulators.pty import PtyPort
+from sim_backend.emulators.timing import fine_timer_slack
 from sim_backend.world import SimWorld
 
 #: Something to run once a status packet has gone out (a new id, a reboot...).
@@ -665,12 +664,6 @@ class _Faults:
     scheduled: list[_Schedule] = field(default_factory=list)
 
 
-def _set_timer_slack() -> None:
-    """Ask Linux for a 1 µs timer slack in this thread (sleeps end closer to their time)."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL(None).prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK
-
-
 class DynamixelEmulator:
     """A chain of emulated Dynamixel servos on a pty, driving a simulated robot.
 
@@ -742,7 +735,6 @@ class DynamixelEmulator:
         self._parser = InstructionParser()
         self._wire_free = 0.0
         self._last_rx = 0.0
-        self._slack_set = False
         model = world.model
         self._qadr = np.zeros(len(chain), dtype=np.intp)
         self._dadr = np.zeros(len(chain), dtype=np.intp)
@@ -995,9 +987,7 @@ class DynamixelEmulator:
     # ------------------------------------------------------------------ serving
 
     def _on_bytes(self, data: bytes, t_arrival: float) -> None:
-        if not self._slack_set:
-            _set_timer_slack()
-            self._slack_set = True
+        fine_timer_slack()
         faults = self._faults
         if faults.silent:
             self._parser.reset()

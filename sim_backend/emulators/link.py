@@ -34,8 +34,6 @@ is at most ``spin_s`` of CPU per answer, in the host's thread.
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import itertools
 import math
 import threading
@@ -46,6 +44,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import serial
+
+from sim_backend.emulators.timing import fine_timer_slack
 
 #: This package holds ``protocol_emu``, the ``emu://`` handler pyserial looks up.
 _HANDLER_PACKAGE = "sim_backend.emulators"
@@ -60,16 +60,6 @@ SPIN_S = 150e-6
 _registry: dict[str, weakref.ref[SerialLink]] = {}
 _registry_lock = threading.Lock()
 _serial_numbers = itertools.count(1)
-_slack = threading.local()
-
-
-def _fine_timer_slack() -> None:
-    """Ask Linux once per thread for a 1 µs timer slack (sleeps end closer to their time)."""
-    if getattr(_slack, "set", False):
-        return
-    _slack.set = True
-    with contextlib.suppress(Exception):
-        ctypes.CDLL(None).prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK
 
 
 @dataclass
@@ -301,7 +291,7 @@ class SerialLink:
         """
         if size <= 0:
             return b""
-        _fine_timer_slack()
+        fine_timer_slack()
         c0 = time.thread_time()
         out = bytearray()
         cond = self._cond

@@ -26,6 +26,8 @@ import time
 import tty
 from collections.abc import Callable
 
+from sim_backend.emulators.timing import sleep_until
+
 #: termios speed constant -> bits per second (those this platform defines).
 _SPEEDS: dict[int, int] = {
     getattr(termios, f"B{rate}"): rate
@@ -40,20 +42,6 @@ _BOTHER = 0o010000
 #: ioctl TCGETS2 (Linux): struct termios2 is 4 flags, c_line, 19 c_cc, then ispeed, ospeed.
 _TCGETS2 = 0x802C542A
 _TERMIOS2 = struct.Struct("4I B 19s 2I")
-
-
-def sleep_until(t: float) -> None:
-    """Return at :func:`time.perf_counter` time ``t``: sleep to 100 µs before it, then spin."""
-    while True:
-        left = t - time.perf_counter()
-        if left <= 0.0:
-            return
-        if left > 150e-6:
-            time.sleep(left - 100e-6)
-        else:
-            while time.perf_counter() < t:
-                pass
-            return
 
 
 class PtyPort:
