@@ -257,6 +257,20 @@ def test_scan_finds_every_servo(description: RobotDescription, transport: str) -
         emu.close()
 
 
+def test_scan_asks_again_when_a_broadcast_ping_finds_nobody(
+    description: RobotDescription,
+) -> None:
+    emu = make_emulator(description)
+    try:
+        emu.drop_next(2)  # the first two broadcast pings go unanswered (a stalled emulator)
+        found = scan(emu.port, (BAUD,), timeout_s=0.01)
+        assert sorted(f.servo_id for f in found) == list(range(1, 15))
+        emu.drop_next(3)  # more than the retries: nobody, and no error
+        assert scan(emu.port, (BAUD,), timeout_s=0.01) == []
+    finally:
+        emu.close()
+
+
 def test_scan_of_named_ids_pings_a_silent_one_again(description: RobotDescription) -> None:
     emu = make_emulator(description)
     try:

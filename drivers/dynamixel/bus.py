@@ -191,8 +191,9 @@ def scan(
     retries: int = 2,
 ) -> list[FoundServo]:
     """Find servos on ``url``: ping every id in ``ids`` (default 0..252 by broadcast ping) at
-    each rate of ``bauds``.  An id of ``ids`` that did not answer is pinged again, up to
-    ``retries`` times (a reply lost to a host stall is not a missing servo).
+    each rate of ``bauds``.  An id of ``ids`` that did not answer, or a broadcast ping nobody
+    answered, is pinged again, up to ``retries`` times (a reply lost to a host stall is not a
+    missing servo).
 
     Raises:
         CommunicationError: the port cannot be opened or fails.
@@ -204,7 +205,11 @@ def scan(
         port = _open(url, baud, timeout_s, device)
         try:
             if asked is None:
-                found += _ping(port, codec.BROADCAST_ID, baud, timeout_s)
+                for _ in range(max(0, retries) + 1):
+                    answered = _ping(port, codec.BROADCAST_ID, baud, timeout_s)
+                    found += answered
+                    if answered:
+                        break
                 continue
             todo = asked
             for _ in range(max(0, retries) + 1):
