@@ -53,6 +53,7 @@ from calib.model import (
     joint_to_servo,
     servo_to_joint,
 )
+from drivers import HOST_STALL_S
 from drivers.dynamixel import codec
 from drivers.dynamixel.tables import (
     ALL_BAUD_RATES,
@@ -100,10 +101,6 @@ ADDR_PRESENT_POSITION = _REFERENCE.item("present_position").address
 WRITE_TIMEOUT_S = 0.1
 #: Longest single blocking read on the port (s); transactions loop to their deadline.
 READ_SLICE_S = 0.002
-#: A wait for replies looked at more than this long (s) after its deadline was cut short by
-#: the host, not by the servos (a read slice ends within READ_SLICE_S of it): it gets one
-#: more timeout (``BusStats.host_stalls``).
-HOST_STALL_S = 0.02
 #: How far (pulses) a joint may sit outside its range and still be activated (clamped).
 ACTIVATE_SLACK_TICKS = 2
 #: Operating modes in which Goal Position is honoured (position, extended, current-based).

@@ -33,14 +33,12 @@ import numpy as np
 import serial
 
 from calib.model import FtCalibration, apply_ft_matrix
+from drivers import HOST_STALL_S
 from drivers.dynpick import codec
 from robot_runtime.errors import CommunicationError, HalError
 from robot_runtime.hal import ForceTorqueSensor, Lifecycle, Wrench
 
 _PORT_ERRORS = (serial.SerialException, OSError, ValueError, termios.error)
-#: A poller that has not finished a poll for this long beyond its longest poll (s) was
-#: stalled by the host: its silence is not the sensor's.
-HOST_STALL_S = 0.02
 
 
 class DynPickSensor(ForceTorqueSensor):

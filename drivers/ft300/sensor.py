@@ -37,6 +37,7 @@ import numpy as np
 import serial
 
 from calib.model import FtCalibration, apply_ft_matrix
+from drivers import HOST_STALL_S
 from drivers.ft300 import codec
 from robot_runtime.errors import CommunicationError, DeviceFaultError, HalError
 from robot_runtime.hal import ForceTorqueSensor, Wrench
@@ -50,9 +51,6 @@ _PORT_ERRORS = (serial.SerialException, OSError, ValueError, termios.error)
 STREAM_CONFIRM_S = 0.06
 #: The reader's blocking read on the port (s): it looks at least this often while it runs.
 READER_TIMEOUT_S = 0.02
-#: A reader that has not looked at the port for this long beyond READER_TIMEOUT_S (s) was
-#: stalled by the host: its silence is not the sensor's.
-HOST_STALL_S = 0.02
 
 
 class Ft300Sensor(ForceTorqueSensor):

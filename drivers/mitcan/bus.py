@@ -55,6 +55,7 @@ import can
 import numpy as np
 
 from calib.model import CalibrationError, JointCalibration, joint_to_servo, servo_to_joint
+from drivers import HOST_STALL_S
 from drivers.mitcan import codec
 from drivers.mitcan.config import MitCanConfig, MitRanges
 from robot_runtime.errors import CommunicationError, DeviceFaultError
@@ -62,9 +63,6 @@ from robot_runtime.hal import FloatArray, JointStates, Lifecycle, ServoBus
 
 #: Exceptions of python-can and of the serial port under it that mean the interface failed.
 _LINK_ERRORS = (can.CanError, OSError)
-#: A wait for replies looked at more than this long (s) after its deadline was cut short by
-#: the host, not by the actuators: it gets one more reply timeout (``host_stalls``).
-HOST_STALL_S = 0.02
 
 
 @dataclass(slots=True)
@@ -378,7 +376,7 @@ class MitCanBus(ServoBus):
             except _LINK_ERRORS as exc:
                 raise self._link_error(what, exc) from exc
             deadline = time.monotonic() + timeout_s
-            graced = late = drained = False
+            graced = drained = False
             while pending:
                 now = time.monotonic()
                 left = deadline - now
@@ -386,7 +384,7 @@ class MitCanBus(ServoBus):
                     if not drained:
                         # past the deadline: first take what is queued (waits of 0), for
                         # a reply that arrived answered in time, however late this looks
-                        late, left = True, 0.0
+                        left = 0.0
                     elif graced or now - deadline <= HOST_STALL_S:
                         break
                     else:
@@ -397,7 +395,7 @@ class MitCanBus(ServoBus):
                         stats.host_stalls += 1
                         deadline = now + timeout_s
                         left = timeout_s
-                        late = drained = False
+                        drained = False
                 try:
                     msg = bus.recv(left)
                 except ValueError as exc:  # an adapter line that is not a frame
@@ -407,7 +405,7 @@ class MitCanBus(ServoBus):
                 except _LINK_ERRORS as exc:
                     raise self._link_error(what, exc) from exc
                 if msg is None:
-                    drained = late  # the wait ran out (past the deadline: nothing queued)
+                    drained = left == 0.0  # past the deadline, nothing more was queued
                     continue
                 i = self._accept(msg)
                 if i >= 0 and not answered[i]:
