@@ -3,7 +3,9 @@
 The models are small MJCFs written here with the naming of ``sim_backend.mjcf`` (hinges and
 position actuators named like the description's joints, ``trunk``, ``floor``, ``left_sole`` /
 ``right_sole``, ``bar``, ``ft_sensor`` with ``ft_site`` and ``ft_force`` / ``ft_torque``,
-``bar_centre``), so they test the devices without the full humanoid.
+``bar_centre``) and its collision rule (robot geoms touch the floor, never each other), so
+they test the devices without the full humanoid.  Two tests check that rule on the arm model
+and on the generated small14 model across their joint ranges.
 """
 
 from __future__ import annotations
@@ -34,11 +36,22 @@ from tests.hal_contract import FloatArray, ForceTorqueSensorContract, ServoBusCo
 # a bar welded to it carrying the F/T sensor body.  Keyframe "bent": J1 at 0.8 rad, where
 # gravity loads the shoulder.  The servos' kv on these light links is unstable with the
 # explicit Euler integrator at 2 ms: implicitfast integrates it implicitly.
+# Collisions follow sim_backend.mjcf: robot geoms collide with the floor only (contype 1,
+# conaffinity 0; the floor 1, 1).  MuJoCo's parent-child filter does not help here: the trunk
+# has no joint, so it is static, and contacts with a static parent are never filtered.  The
+# upper-arm capsule starts at the shoulder axis inside the trunk box, so without the bits it
+# touches the box: up to MuJoCo 4.0 in one contact 2 cm from the hinge axis, whose friction
+# brakes a limp arm; from 4.1 (capsule-box collider fix, commit 026907613: contacts where the
+# capsule's centreline crosses the box are no longer missed) also where its axis leaves the
+# box's bottom face, which holds a limp arm up and overloads J1.
 ARM_XML = """
 <mujoco model="arm">
   <option timestep="0.002" integrator="implicitfast"/>
+  <default>
+    <geom contype="1" conaffinity="0"/>
+  </default>
   <worldbody>
-    <geom name="floor" type="plane" size="2 2 0.1"/>
+    <geom name="floor" type="plane" size="2 2 0.1" conaffinity="1"/>
     <body name="trunk" pos="0 0 1">
       <geom name="trunk_box" type="box" size="0.05 0.05 0.05" mass="1"/>
       <body name="upper">
@@ -228,20 +241,80 @@ def test_torque_off_produces_no_torque_and_the_arm_falls(description: RobotDescr
     assert abs(bus.read().effort_nm[0]) > 0.1
 
     bus.deactivate()
-    lowest = math.inf
+    lowest = math.inf  # the least J1 (rad) reached in the next second
     for _ in range(100):
         run(world, 0.01)
         states = bus.read()
         assert np.all(states.effort_nm == 0.0)
         assert np.all(world.data.actuator_force == 0.0)
-        lowest = min(lowest, abs(states.position_rad[0]))
-    assert lowest < 0.4  # swung halfway down at least: limp
+        lowest = min(lowest, states.position_rad[0])
+    # Limp: it swings from +0.8 rad through the hanging pose to about -0.55 rad.  Anything that
+    # brakes it (a contact of the arm with the trunk: 0.73 rad with MuJoCo 4.1, 0.32 rad before)
+    # keeps it on the first side.
+    assert lowest < -0.3
 
     bus.activate()  # enabling holds where it is now, not where it was
     now = bus.read().position_rad.copy()
     run(world, 0.02)
     assert abs(bus.read().position_rad[0]) < 0.8
     np.testing.assert_allclose(world.data.ctrl[actuator_ids(world)], now, atol=1e-12)
+
+
+def self_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> set[tuple[str, str]]:
+    """Geom-name pairs of the active contacts in ``data`` that do not involve ``floor``."""
+    floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+
+    def name(geom: int) -> str:
+        return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom) or f"<geom {geom}>"
+
+    pairs = ((int(c.geom[0]), int(c.geom[1]), c.exclude) for c in data.contact[: data.ncon])
+    return {(name(g1), name(g2)) for g1, g2, ex in pairs if ex == 0 and floor not in (g1, g2)}
+
+
+def test_arm_touches_nothing_of_itself_in_any_pose(description: RobotDescription) -> None:
+    # The robot's links never collide with each other (sim_backend.mjcf): across the joint
+    # ranges the arm model, its keyframe included, has no contact but with the floor.  The
+    # trunk is static, so MuJoCo does not filter its contacts with the upper arm: without the
+    # collision bits (ARM_XML) the shoulder's capsule-box overlap is one contact up to 4.0, two
+    # from 4.1, and the arm cannot hang limp.
+    world = arm_world()
+    model, data = world.model, world.data
+    j1, j2 = description.joints
+    poses = [(0.0, 0.0), (0.8, 0.0)]  # default and "bent"
+    poses += itertools.product(
+        np.linspace(j1.lower_rad, j1.upper_rad, 17), np.linspace(j2.lower_rad, j2.upper_rad, 11)
+    )
+    for q1, q2 in poses:
+        data.qpos[:] = (q1, q2)
+        mujoco.mj_forward(model, data)
+        touching = self_contacts(model, data)
+        assert touching == set(), f"J1 {q1:+.2f} rad, J2 {q2:+.2f} rad: {touching}"
+
+
+def test_small14_touches_nothing_of_itself() -> None:
+    # The generated humanoid: no contact between two of its geoms while it stands in its home
+    # pose, nor in random poses within the joint limits (lifted clear of the floor), where many
+    # pairs would overlap (the bar and the right forearm at home) if its geoms collided.
+    from robot_runtime.description import load_description
+    from sim_backend.mjcf import build_model
+
+    d = load_description("small14")
+    model = build_model(d)
+    world = SimWorld(model, keyframe="home")
+    data = world.data
+    for _ in range(100):
+        world.step(10)
+        assert self_contacts(model, data) == set(), f"standing, {world.time_s:.2f} s"
+    assert data.ncon > 0  # the soles do touch the floor
+    rng = np.random.default_rng(1)
+    lower = np.array([j.lower_rad for j in d.joints])
+    upper = np.array([j.upper_rad for j in d.joints])
+    for _ in range(200):
+        world.reset("home")
+        data.qpos[2] += 0.5
+        data.qpos[7:] = rng.uniform(lower, upper)
+        mujoco.mj_forward(model, data)
+        assert self_contacts(model, data) == set(), f"pose {np.round(data.qpos[7:], 2)}"
 
 
 def test_torque_off_at_configure_and_close(description: RobotDescription) -> None:
