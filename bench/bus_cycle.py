@@ -37,7 +37,11 @@ Each figure is the best of ``--repeat`` runs (the median cycle of each run), bes
 with pacing off: what the driver and the emulator cost in software, the floor under the
 overhead.
 
-Run: ``.venv/bin/python bench/bus_cycle.py [--cycles 1000] [--repeat 3] [--fast-read]``
+``--markdown`` prints the header line and the tables of docs/drivers.md (one row per
+placement; then the MIT CAN table of ``bus_cycle_can.py``) instead of the lines.
+
+Run: ``.venv/bin/python bench/bus_cycle.py [--cycles 1000] [--repeat 3] [--fast-read]
+[--markdown]``
 """
 
 from __future__ import annotations
@@ -52,7 +56,9 @@ import subprocess
 import sys
 import time
 import tty
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+
+from benchtable import header, print_markdown
 
 from drivers.dynamixel import DynamixelBus, codec
 from robot_runtime.description import load_description
@@ -162,12 +168,24 @@ def dynamixel_cycle(
         bus.configure()
         bus.activate()
         goal = bus.read().position_rad.copy()
-        for _ in range(warmup):
-            bus.read()
-            bus.write(goal)
+        faults = 0
+        warm = 0
+        while warm < warmup:
+            try:
+                bus.read()
+                bus.write(goal)
+            except CommunicationError:
+                # a stall of the loaded machine longer than every retry, in the warm-up:
+                # counted with the others below, the link recovered
+                faults += 1
+                if faults > 10:
+                    raise
+                bus.recover()
+                bus.activate()
+                continue
+            warm += 1
         retries0 = bus.stats.retries
         durations: list[float] = []
-        faults = 0
         link = emulator.link_stats if emulator is not None else None
         not_driver0 = 0.0 if link is None else link.serve_cpu_s + link.wait_cpu_s
         cpu0 = time.thread_time()
@@ -268,8 +286,10 @@ def bare_serve(fd: int, baud: int) -> int:
     ``fd``, answer each request byte ``1`` (a Sync Read of :data:`PEER_REQUEST` bytes) with
     :data:`PEER_REPLY` zero bytes when the wire model says their last byte arrives, and take
     each byte ``2`` (a Sync Write of :data:`PEER_WRITE` bytes) as wire time only: the
-    emulator's pacing with no protocol work at all.  Runs until the parent ends it."""
+    emulator's pacing with no protocol work at all.  Says ``ready`` on standard output once
+    it listens; runs until the parent ends it."""
     tty.setraw(fd)
+    print("ready", flush=True)
     byte_s = 10.0 / baud
     wire_free = 0.0
     buf = b""
@@ -296,17 +316,36 @@ def bare_serve(fd: int, baud: int) -> int:
                 break
 
 
+#: How long the bare peer waits for a reply before it gives up (s).
+PEER_REPLY_WAIT_S = 30.0
+#: A bare peer cycle longer than this is a stall of the host, left out of its median (s).
+PEER_STALL_S = 1.0
+
+
 def bare_peer_cycle(baud: int, cycles: int = 1000, warmup: int = 100) -> dict[str, float]:
     """The floor of this machine under :func:`dynamixel_cycle`: the same bytes each way and
     the same wire-time pacing over a pty, between a bare host and a bare server in a child
     process on this CPU (:func:`bare_serve`), neither doing any protocol work.  Returns
-    ``cycle_ms`` (median), ``limit_ms`` and ``ratio`` as :func:`dynamixel_cycle` does."""
+    ``cycle_ms`` (median), ``limit_ms`` and ``ratio`` as :func:`dynamixel_cycle` does, and
+    ``out_of_step``: cycles under half the wire time (0 expected: a reply taken for another
+    request's)."""
     master, slave = os.openpty()
     tty.setraw(slave)
     argv = [sys.executable, os.path.abspath(__file__), "--bare-serve", str(baud), str(master)]
-    child = subprocess.Popen(argv, pass_fds=(master,), stdin=subprocess.DEVNULL)
+    child = subprocess.Popen(
+        argv, pass_fds=(master,), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True
+    )
     os.close(master)
     os.set_blocking(slave, False)
+    # Wait until it listens: requests sent before would be answered late, each reply then
+    # taken for the next request's (a loaded machine takes seconds to start a process).
+    assert child.stdout is not None
+    ready, _, _ = select.select([child.stdout], [], [], 60.0)
+    if not ready or child.stdout.readline().strip() != "ready":
+        os.kill(child.pid, signal.SIGTERM)
+        child.wait(10)
+        os.close(slave)
+        raise RuntimeError("the bare peer's server process did not start")
     request = bytes((1,)) + bytes(PEER_REQUEST - 1)
     write = bytes((2,)) + bytes(PEER_WRITE - 1)
     durations: list[float] = []
@@ -315,21 +354,34 @@ def bare_peer_cycle(baud: int, cycles: int = 1000, warmup: int = 100) -> dict[st
             t0 = time.perf_counter()
             os.write(slave, request)
             got = 0
-            deadline = t0 + 1.0
+            # Wait for this request's own reply, however late: the server answers every
+            # request once, so a reply given up on would be taken for the next request's and
+            # every later cycle would read shorter than the wire allows.
+            deadline = t0 + PEER_REPLY_WAIT_S
             while got < PEER_REPLY and time.perf_counter() < deadline:
                 select.select([slave], [], [], 0.05)
                 with contextlib.suppress(BlockingIOError):
                     got += len(os.read(slave, PEER_REPLY - got))
+            if got < PEER_REPLY:
+                raise RuntimeError(f"the bare peer's server gave no reply in {PEER_REPLY_WAIT_S} s")
             os.write(slave, write)
-            if k >= warmup and got == PEER_REPLY:
-                durations.append(time.perf_counter() - t0)
+            took = time.perf_counter() - t0
+            if k >= warmup and took <= PEER_STALL_S:  # a longer one is the host, not the pty
+                durations.append(took)
     finally:
         os.kill(child.pid, signal.SIGTERM)
         child.wait(10)
         os.close(slave)
     limit = (PEER_REQUEST + PEER_REPLY + PEER_WRITE) * 10.0 / baud
     median = statistics.median(durations)
-    return {"limit_ms": limit * 1e3, "cycle_ms": median * 1e3, "ratio": limit / median}
+    # under half the wire time: impossible for a paced reply, so a reply taken for another's
+    out_of_step = sum(1 for d in durations if d < 0.5 * limit)
+    return {
+        "limit_ms": limit * 1e3,
+        "cycle_ms": median * 1e3,
+        "ratio": limit / median,
+        "out_of_step": float(out_of_step),
+    }
 
 
 def best_of(repeat: int, baud: int, **kwargs: object) -> dict[str, float]:
@@ -352,6 +404,27 @@ def _line(name: str, r: dict[str, float], software: dict[str, float] | None) -> 
     )
 
 
+#: The placements' names in the ``--markdown`` table, in the order of :data:`PLACEMENTS`.
+PLACEMENT_NAMES = (
+    "pty, own process, other CPU",
+    "pty, own process, this CPU",
+    "pty, thread of this process",
+    "in-process link",
+)
+#: Columns of the ``--markdown`` Dynamixel table.
+MARKDOWN_HEAD = (
+    "placement",
+    "1 Mbaud cycle",
+    "1 Mbaud ratio",
+    "4 Mbaud cycle",
+    "4 Mbaud ratio",
+    "4 Mbaud against the peer",
+    "4 Mbaud CPU",
+    "unpaced 1 / 4 Mbaud",
+    "retries",
+)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cycles", type=int, default=1000)
@@ -359,6 +432,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU")
     parser.add_argument("--repeat", type=int, default=3, help="best of this many runs")
     parser.add_argument("--no-can", action="store_true", help="skip the MIT CAN half")
+    parser.add_argument(
+        "--markdown", action="store_true", help="print the header line and Markdown tables"
+    )
     parser.add_argument("--serve", type=int, metavar="BAUD", help=argparse.SUPPRESS)
     parser.add_argument("--no-pacing", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--same-cpu", action="store_true", help=argparse.SUPPRESS)
@@ -368,16 +444,21 @@ def main(argv: list[str] | None = None) -> int:
         return bare_serve(args.bare_serve[1], args.bare_serve[0])
     if args.serve is not None:
         return serve(args.serve, not args.no_pacing, args.same_cpu)
-    print(
+    if args.cycles < 10 or args.repeat < 1:
+        parser.error(f"--cycles must be >= 10 and --repeat >= 1 (got {args.cycles}, {args.repeat})")
+    first_line = header(None if argv is None else ["bus_cycle.py", *argv])
+    say = _quiet if args.markdown else print  # the lines, or none under --markdown
+    rows: list[tuple[str, ...]] = []
+    say(
         f"README 5 cross-check: 14 x 4-byte sync read + sync write at 1 Mbaud = "
         f"{readme_limit_s(1_000_000) * 1e3:.2f} ms (README: 3.22 ms)"
     )
-    print(
+    say(
         f"bus cycle: {ROBOT}, 14 servos, sync read 126..135 (current, velocity, position) "
         "+ sync write of goal positions, return delay 0"
     )
     with pinned(not args.no_pin) as cpu:
-        print("pinned to CPU", cpu if cpu is not None else "(none)")
+        say("pinned to CPU", cpu if cpu is not None else "(none)")
         peers = {
             baud: min(
                 (bare_peer_cycle(baud, args.cycles) for _ in range(max(1, args.repeat))),
@@ -385,17 +466,33 @@ def main(argv: list[str] | None = None) -> int:
             )
             for baud in (1_000_000, 4_000_000)
         }
-        print(
+        say(
             "peer, this machine's floor: the same bytes and wire-time pacing over a pty between "
             "a bare host and a bare server process on this CPU, no protocol work:"
         )
         for baud, r in peers.items():
-            print(
+            say(
                 f"{'bare pty peer':<20} {baud / 1e6:3.1f} Mbaud: limit {r['limit_ms']:.3f} ms, "
                 f"cycle {r['cycle_ms']:.3f} ms median, ratio {r['ratio']:.3f}"
             )
-        for separate, same_cpu, transport, title in PLACEMENTS:
-            print(title)
+        rows.append(
+            (
+                "bare pty peer (the floor)",
+                f"{peers[1_000_000]['cycle_ms']:.3f} ms",
+                f"{peers[1_000_000]['ratio']:.3f}",
+                f"{peers[4_000_000]['cycle_ms']:.3f} ms",
+                f"{peers[4_000_000]['ratio']:.3f}",
+                "1",
+                "-",
+                "-",
+                "-",
+            )
+        )
+        for (separate, same_cpu, transport, title), short in zip(
+            PLACEMENTS, PLACEMENT_NAMES, strict=True
+        ):
+            say(title)
+            got: dict[tuple[int, bool], tuple[dict[str, float], dict[str, float]]] = {}
             for baud in (1_000_000, 4_000_000):
                 for fast in (False, True) if args.fast_read else (False,):
                     kw: dict[str, object] = {
@@ -407,21 +504,69 @@ def main(argv: list[str] | None = None) -> int:
                     }
                     paced = best_of(args.repeat, baud, **kw)
                     software = best_of(args.repeat, baud, pacing=False, **kw)
+                    got[baud, fast] = (paced, software)
                     name = "dynamixel fast read" if fast else "dynamixel sync read"
-                    print(_line(name, paced, software))
+                    say(_line(name, paced, software))
                     if not fast:
-                        print(
+                        say(
                             f"{'':<20} against the bare peer: "
                             f"{paced['ratio'] / peers[baud]['ratio']:.3f}"
                         )
+            for fast in (False, True) if args.fast_read else (False,):
+                (p1, s1), (p4, s4) = got[1_000_000, fast], got[4_000_000, fast]
+                bold = "**" if transport == "link" and not fast else ""
+                rows.append(
+                    (
+                        f"{bold}{short}{' (fast read)' if fast else ''}{bold}",
+                        f"{p1['cycle_ms']:.3f} ms",
+                        f"{bold}{p1['ratio']:.3f}{bold}",
+                        f"{p4['cycle_ms']:.3f} ms",
+                        f"{bold}{p4['ratio']:.3f}{bold}",
+                        "-" if fast else f"{p4['ratio'] / peers[4_000_000]['ratio']:.3f}",
+                        f"{p4['cpu_us']:.0f} µs",
+                        f"{s1['cycle_ms']:.3f} / {s4['cycle_ms']:.3f} ms",
+                        f"{p1['retries']:.0f} / {p4['retries']:.0f}"
+                        + (
+                            f" ({p1['faults']:.0f} / {p4['faults']:.0f} cycles lost to stalls)"
+                            if p1["faults"] or p4["faults"]
+                            else ""
+                        ),
+                    )
+                )
+    tables: list[tuple[Sequence[str], Sequence[Sequence[object]]]] = [(MARKDOWN_HEAD, rows)]
     if not args.no_can:
         # the CAN half lives beside this file (bench/bus_cycle_can.py)
-        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
         import bus_cycle_can
 
-        print("MIT CAN, 14 actuators at 1 Mbit/s:")
-        bus_cycle_can.main([])
+        say("MIT CAN, 14 actuators at 1 Mbit/s:")
+        if args.markdown:
+            can = bus_cycle_can.measure(1_000_000, bus_cycle_can.DEFAULT_CYCLES, args.repeat)
+            can_rows = [bus_cycle_can.markdown_row(dlc, r, free) for dlc, r, free in can]
+            tables.append((bus_cycle_can.MARKDOWN_HEAD, can_rows))
+        else:
+            bus_cycle_can.main(["--repeat", str(args.repeat)])
+    if args.markdown:
+        print_markdown(
+            first_line,
+            tables,
+            [
+                f"Dynamixel: best of {args.repeat} x {args.cycles} cycles, "
+                f"{'pinned to CPU ' + str(cpu) if cpu is not None else 'not pinned'}; "
+                "ratio = wire-time limit / median cycle (target >= "
+                f"{TARGET_RATIO}); CPU is the driver's per cycle; retries at 1 / 4 Mbaud."
+                + (
+                    f" MIT CAN: best of {args.repeat} x {bus_cycle_can.DEFAULT_CYCLES} cycles "
+                    "at 1 Mbit/s, worst-case stuffing."
+                    if not args.no_can
+                    else ""
+                )
+            ],
+        )
     return 0
+
+
+def _quiet(*_args: object, **_kwargs: object) -> None:
+    """``print`` under ``--markdown``: the line-by-line report is left out."""
 
 
 if __name__ == "__main__":

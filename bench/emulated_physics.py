@@ -27,7 +27,10 @@ printed beside it.
 The machine is shared and noisy: each figure is the best of ``--repeat`` runs of
 ``--periods`` periods, the kinds interleaved in each run.
 
+``--markdown`` prints the header line and the figures as a Markdown table.
+
     .venv/bin/python bench/emulated_physics.py [--periods 2000] [--repeat 3] [--no-mitcan]
+                                               [--markdown]
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from typing import Any
 import can
 import mujoco
 import numpy as np
+from benchtable import header, print_markdown
 
 from drivers.dynamixel import DynamixelBus
 from robot_runtime.control.paper import PaperController
@@ -231,10 +235,21 @@ def mitcan(description: RobotDescription, periods: int, repeat: int) -> dict[str
         robot.close()
 
 
-def _row(label: str, cpu_s: float, bare_s: float | None = None) -> str:
-    """``label``: CPU per period (ms), its share of the period, its ratio to bare mj_step."""
-    text = f"{label:<46} {cpu_s * 1e3:6.3f} ms = {cpu_s / CONTROL_DT_S:5.3f} of the budget"
-    return text if bare_s is None else f"{text}, {cpu_s / bare_s:5.1f}x bare mj_step"
+def _cells(label: str, cpu_s: float, bare_s: float | None = None) -> tuple[str, str, str, str]:
+    """``label``, CPU per period (ms), its share of the period, its ratio to bare mj_step."""
+    return (
+        label,
+        f"{cpu_s * 1e3:.3f}",
+        f"{cpu_s / CONTROL_DT_S:.3f}",
+        "-" if bare_s is None else f"{cpu_s / bare_s:.1f}x",
+    )
+
+
+def _row(cells: tuple[str, str, str, str]) -> str:
+    """One line of the plain report from :func:`_cells`."""
+    label, ms, share, ratio = cells
+    text = f"{label:<46} {ms:>6} ms = {share} of the budget"
+    return text if ratio == "-" else f"{text}, {ratio:>6} bare mj_step"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -242,9 +257,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--periods", type=int, default=2000)
     parser.add_argument("--repeat", type=int, default=3, help="best of this many runs")
     parser.add_argument("--no-mitcan", action="store_true", help="skip the MIT CAN emulator")
+    parser.add_argument(
+        "--markdown", action="store_true", help="print the header line and a Markdown table"
+    )
     args = parser.parse_args(argv)
+    if args.periods < 4 or args.repeat < 1:
+        parser.error(f"--periods must be >= 4, --repeat >= 1 (got {args.periods}, {args.repeat})")
+    first_line = header(None if argv is None else ["emulated_physics.py", *argv])
     description = load_description(ROBOT)
-    print(
+    title = (
         f"emulated physics per control period: {ROBOT}, 14 servos, "
         f"{CONTROL_DT_S * 1e3:.0f} ms period = 5 x 1 ms physics steps, torque on; CPU of the "
         f"stepping thread, best of {args.repeat} x {args.periods} periods"
@@ -252,21 +273,34 @@ def main(argv: list[str] | None = None) -> int:
     d = dynamixel(description, args.periods, args.repeat)
     speedup = d["per_servo"] / d["batched"]
     verdict = "ok" if speedup >= TARGET_SPEEDUP else f"below target {TARGET_SPEEDUP:.0f}x"
-    print(_row("bare mj_step x 5 (same model, same run)", d["bare"]))
-    print(_row("dynamixel, servos batched (the emulator)", d["batched"], d["bare"]))
-    print(_row("dynamixel, one call per servo (before, peer)", d["per_servo"], d["bare"]))
-    print(
-        f"  batched / per servo: {speedup:.1f}x cheaper (target >= {TARGET_SPEEDUP:.0f}x) "
-        f"[{verdict}]"
-    )
+    rows = [
+        _cells("bare mj_step x 5 (same model, same run)", d["bare"]),
+        _cells("dynamixel, servos batched (the emulator)", d["batched"], d["bare"]),
+        _cells("dynamixel, one call per servo (before, peer)", d["per_servo"], d["bare"]),
+    ]
+    notes = [
+        f"batched / per servo: {speedup:.1f}x cheaper (target >= {TARGET_SPEEDUP:.0f}x) [{verdict}]"
+    ]
     if not args.no_mitcan:
         m = mitcan(description, args.periods, args.repeat)
-        print(_row("bare mj_step x 5 (same model, same run)", m["bare"]))
-        print(_row("mitcan, physics step (no servo loop in it)", m["advance"], m["bare"]))
-        print(
-            _row("mitcan, 14 command frames (emulator side)", m["frames"])
-            + f", {m['frames'] / 14 * 1e6:.0f} us a frame (the servos' work happens here)"
+        rows += [
+            _cells("bare mj_step x 5 (same model, same run, MIT)", m["bare"]),
+            _cells("mitcan, physics step (no servo loop in it)", m["advance"], m["bare"]),
+            _cells("mitcan, 14 command frames (emulator side)", m["frames"]),
+        ]
+        notes.append(
+            f"mitcan: {m['frames'] / 14 * 1e6:.0f} us a command frame (the servos' work "
+            "happens there)"
         )
+    if args.markdown:
+        head = ("per control period", "CPU ms", "of the 5 ms budget", "vs bare mj_step")
+        print_markdown(first_line, [(head, rows)], [title, *notes])
+        return 0
+    print(title)
+    for cells in rows:
+        print(_row(cells))
+    for note in notes:
+        print("  " + note)
     return 0
 
 

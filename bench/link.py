@@ -76,8 +76,11 @@ Measurements, rows of two tables:
 The machine is shared and noisy: compare rows measured in one run.  With defaults the whole
 bench takes about 90 s.
 
+``--markdown`` prints the header line, the tables (round trips, ratios, deadline misses) and
+the lines printed beside them as a list.
+
     .venv/bin/python bench/link.py [--count 2000] [--warmup 200] [--split-seconds 60]
-                                   [--no-split]
+                                   [--no-split] [--markdown]
 """
 
 from __future__ import annotations
@@ -96,11 +99,13 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from benchtable import header, print_markdown
 from numpy.typing import NDArray
 
 from robot_runtime.errors import LinkError, MessageError
@@ -645,6 +650,32 @@ def _fmt(v: object, nd: int = 3) -> str:
 # ---------------------------------------------------------------------------------- table
 
 
+ROUND_TRIP_HEAD = ("round trip", "n", "lost", "p50 ms", "p99 ms", "max ms", "p99/period")
+
+
+def round_trip_rows(rows: list[Row], period_s: float) -> list[tuple[str, ...]]:
+    """p50/p99/max of each row (ms), and p99 as a fraction of the control period."""
+    out: list[tuple[str, ...]] = []
+    for r in rows:
+        if r.rtt_s.size == 0:
+            out.append((r.label, "0", f"{r.lost}", "-", "-", "-", "-"))
+            continue
+        ms = r.rtt_s * 1e3
+        p50, p99 = np.percentile(ms, [50, 99])
+        out.append(
+            (
+                r.label,
+                f"{ms.size}",
+                f"{r.lost}",
+                f"{p50:.3f}",
+                f"{p99:.3f}",
+                f"{ms.max():.3f}",
+                f"{p99 / (period_s * 1e3):.1%}",
+            )
+        )
+    return out
+
+
 def print_table(rows: list[Row], period_s: float) -> None:
     """p50/p99/max of each row (ms), and p99 as a fraction of the control period."""
     width = max(len(r.label) for r in rows) + 2
@@ -652,74 +683,95 @@ def print_table(rows: list[Row], period_s: float) -> None:
         f"{'round trip':<{width}}{'n':>7}{'lost':>6}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"
         f"{'p99/period':>12}"
     )
-    for r in rows:
-        if r.rtt_s.size == 0:
-            print(f"{r.label:<{width}}{0:>7}{r.lost:>6}")
+    for label, n, lost, p50, p99, mx, frac in round_trip_rows(rows, period_s):
+        if n == "0":
+            print(f"{label:<{width}}{n:>7}{lost:>6}")
             continue
-        ms = r.rtt_s * 1e3
-        p50, p99 = np.percentile(ms, [50, 99])
-        print(
-            f"{r.label:<{width}}{ms.size:>7}{r.lost:>6}{p50:>9.3f}{p99:>9.3f}{ms.max():>9.3f}"
-            f"{p99 / (period_s * 1e3):>12.1%}"
-        )
+        print(f"{label:<{width}}{n:>7}{lost:>6}{p50:>9}{p99:>9}{mx:>9}{frac:>12}")
 
 
 def _p(row: Row, q: float) -> float:
     return float(np.percentile(row.rtt_s, q)) * 1e3 if row.rtt_s.size else math.nan
 
 
-def print_ratios(raw: Row, paced: Row, fig: BrainFigures) -> None:
-    """What the through-brain round trip is made of, and its ratios to the raw one."""
+RATIO_HEAD = ("ratio through brain / raw (to callback), same run", "value", "target")
+
+
+def ratio_figures(
+    raw: Row, paced: Row, fig: BrainFigures
+) -> tuple[list[str], list[tuple[str, str, str]]]:
+    """What the through-brain round trip is made of (lines), and its ratios to the raw one
+    (rows of label, value, target)."""
     est, lower, upper = fig.rows[0], fig.rows[1], fig.rows[2]
     state_leg, command_legs = fig.rows[4], fig.rows[5]
-    print(
+    r50, r99 = _p(raw, 50), _p(raw, 99)
+    resp = fig.response_ms[0]
+    lines = [
         f"body's own round trip (its HEALTH, last 1024 COMMANDs: start of the cycle that takes "
         f"the COMMAND - state_stamp, with the wait for that cycle): p50 "
-        f"{_fmt(fig.body_rtt_ms[0])} ms, p99 {_fmt(fig.body_rtt_ms[1])} ms"
-    )
-    print(
+        f"{_fmt(fig.body_rtt_ms[0])} ms, p99 {_fmt(fig.body_rtt_ms[1])} ms",
         f"brain: STATE arrival -> COMMAND published (LinkStats response_ms) p50 "
         f"{_fmt(fig.response_ms[0])} ms, p99 {_fmt(fig.response_ms[1])} ms; of which tick "
         f"compute (read, controller, safety stage, encode, publish: tick_us) p50 "
-        f"{_fmt(fig.tick_ms[0])} ms, p99 {_fmt(fig.tick_ms[1])} ms"
-    )
-    r50, r99 = _p(raw, 50), _p(raw, 99)
-    resp = fig.response_ms[0]
-    print(
+        f"{_fmt(fig.tick_ms[0])} ms, p99 {_fmt(fig.tick_ms[1])} ms",
         f"p50s, ms: raw round trip {_fmt(r50)} (one-way ~{_fmt(r50 / 2)}; paced like the loop "
         f"{_fmt(_p(paced, 50))}); through brain "
         f"{_fmt(_p(est, 50))} ~ STATE leg {_fmt(_p(state_leg, 50))} + brain response "
         f"{_fmt(resp)} (tick compute {_fmt(fig.tick_ms[0])}, wake-up and decode "
-        f"{_fmt(resp - fig.tick_ms[0])}) + COMMAND leg ~{_fmt(_p(command_legs, 50) / 2)}"
-    )
-    print(f"{'ratio through brain / raw (to callback), same run':<56}{'value':>8}  target")
+        f"{_fmt(resp - fig.tick_ms[0])}) + COMMAND leg ~{_fmt(_p(command_legs, 50) / 2)}",
+    ]
+    rows: list[tuple[str, str, str]] = []
     for label, row in (("est.", est), ("lower", lower), ("upper", upper)):
         ratio50 = _p(row, 50) / r50
         ok = "OK" if ratio50 <= TARGET_RATIO_P50 else "MISSED"
         target = f"<= {TARGET_RATIO_P50:g}  {ok}" if row is est else "(bound)"
-        print(f"{'  p50 ' + label:<56}{_fmt(ratio50, 2):>8}  {target}")
-    print(f"{'  p99 est.':<56}{_fmt(_p(est, 99) / r99, 2):>8}  (none)")
+        rows.append((f"p50 {label}", _fmt(ratio50, 2), target))
+    rows.append(("p99 est.", _fmt(_p(est, 99) / r99, 2), "(none)"))
     for q in (50, 99):
         ratio = _p(est, q) / _p(paced, q)
-        print(f"{f'  p{q} est. / raw paced like the loop':<56}{_fmt(ratio, 2):>8}  (reading)")
+        rows.append((f"p{q} est. / raw paced like the loop", _fmt(ratio, 2), "(reading)"))
     legs = (_p(est, 50) - resp) / r50
-    print(f"{'  p50 est. without the brain response (legs only)':<56}{_fmt(legs, 2):>8}  (reading)")
+    rows.append(("p50 est. without the brain response (legs only)", _fmt(legs, 2), "(reading)"))
+    return lines, rows
+
+
+def print_ratios(raw: Row, paced: Row, fig: BrainFigures) -> None:
+    """What the through-brain round trip is made of, and its ratios to the raw one."""
+    lines, rows = ratio_figures(raw, paced, fig)
+    for line in lines:
+        print(line)
+    print(f"{RATIO_HEAD[0]:<56}{'value':>8}  target")
+    for label, value, target in rows:
+        print(f"{'  ' + label:<56}{value:>8}  {target}")
+
+
+MISS_HEAD = ("deadline misses", "count", "of", "fraction", "target")
+
+
+def miss_rows(fig: BrainFigures) -> list[tuple[str, ...]]:
+    """The split loop's deadline misses, each against the target."""
+    out: list[tuple[str, ...]] = []
+    for m in fig.misses:
+        ok = "OK" if m.fraction < TARGET_MISS_FRACTION else "MISSED"
+        frac = f"{m.fraction:.3%}" if m.of else "n/a"
+        out.append((m.label, f"{m.count}", f"{m.of}", frac, f"< {TARGET_MISS_FRACTION:.1%}  {ok}"))
+    return out
+
+
+def misses_title(fig: BrainFigures, seconds: float) -> str:
+    return (
+        f"split loop, body + brain over loopback, {fig.commanded_s:.1f} s commanded "
+        f"(--split-seconds {seconds:g}); a miss as defined in the docstring"
+    )
 
 
 def print_misses(fig: BrainFigures, seconds: float) -> None:
     """The split loop's deadline misses, each against the target."""
-    print(
-        f"split loop, body + brain over loopback, {fig.commanded_s:.1f} s commanded "
-        f"(--split-seconds {seconds:g}); a miss as defined in the docstring"
-    )
+    print(misses_title(fig, seconds))
     width = max(len(m.label) for m in fig.misses) + 2
     print(f"{'deadline misses':<{width}}{'count':>7}{'of':>8}{'fraction':>10}  target")
-    for m in fig.misses:
-        ok = "OK" if m.fraction < TARGET_MISS_FRACTION else "MISSED"
-        frac = f"{m.fraction:.3%}" if m.of else "n/a"
-        print(
-            f"{m.label:<{width}}{m.count:>7}{m.of:>8}{frac:>10}  < {TARGET_MISS_FRACTION:.1%}  {ok}"
-        )
+    for label, count, of, frac, target in miss_rows(fig):
+        print(f"{label:<{width}}{count:>7}{of:>8}{frac:>10}  {target}")
 
 
 def main() -> None:
@@ -749,6 +801,9 @@ def main() -> None:
         f"default {DEFAULT_CMD_TIMEOUT_MS:g} ends the loop at this host's ~100 ms stalls)",
     )
     parser.add_argument("--scenario", default="stand", help="the body's and brain's scenario")
+    parser.add_argument(
+        "--markdown", action="store_true", help="print the header line and Markdown tables"
+    )
     parser.add_argument("--echo", metavar="ENDPOINT", help=argparse.SUPPRESS)  # the child
     parser.add_argument("--prefix", help=argparse.SUPPRESS)
     parser.add_argument("--timer", type=float, help=argparse.SUPPRESS)  # the peer child
@@ -764,6 +819,7 @@ def main() -> None:
         return
     if args.count < 1 or args.warmup < 0 or not args.split_seconds > 0:
         parser.error("--count must be >= 1, --warmup >= 0, --split-seconds > 0")
+    first_line = header()
     period_s = load_scenario(args.scenario).control_dt_s
     t0 = time.perf_counter()
     rows: list[Row] = []
@@ -773,13 +829,27 @@ def main() -> None:
     run = run_body_and_brain(args.scenario, seconds, args.cmd_timeout_ms)
     fig = analyse(run, args.warmup)
     rows += fig.rows
-    print(
+    title = (
         f"link round trips over loopback tcp; raw: 2 processes, {args.warmup} warm-up then "
         f"{args.count}; through brain: body, brain, observer processes, {seconds:g} s at "
         f"{1 / period_s:g} Hz, body watchdog {args.cmd_timeout_ms:g} ms, {args.warmup} warm-up "
         f"pairs dropped; control period "
         f"{period_s * 1e3:g} ms (scenario {args.scenario})"
     )
+    if args.markdown:
+        lines, ratios = ratio_figures(rows[0], rows[2], fig)
+        tables: list[tuple[Sequence[str], Sequence[Sequence[object]]]] = [
+            (ROUND_TRIP_HEAD, round_trip_rows(rows, period_s)),
+            (RATIO_HEAD, ratios),
+        ]
+        notes = [title, *lines, *fig.notes]
+        if not args.no_split:
+            tables.append((MISS_HEAD, miss_rows(fig)))
+            notes.append(misses_title(fig, args.split_seconds))
+        notes.append(f"wall time {time.perf_counter() - t0:.1f} s")
+        print_markdown(first_line, tables, [f"- {n}" for n in notes])
+        return
+    print(title)
     print_table(rows, period_s)
     print_ratios(rows[0], rows[2], fig)
     for note in fig.notes:

@@ -53,6 +53,9 @@ counted rather than failed on.  A full run takes about a minute.
 
     .venv/bin/python bench/operator_run.py [--seconds 10] [--events 60] [--force 0.1]
         [--gap 0.5 0.8] [--settle 1.5] [--seed 0] [--pin] [--no-peer] [--skip rate|latency]
+        [--markdown]
+
+``--markdown`` prints the header line, the two parts' tables and their lines as a list.
 """
 
 from __future__ import annotations
@@ -69,6 +72,7 @@ from typing import Any
 
 import numpy as np
 import serial
+from benchtable import header, print_markdown
 from numpy.typing import NDArray
 
 from drivers.dynamixel import codec
@@ -457,6 +461,32 @@ def _ms(v: float) -> str:
     return f"{v * 1e3:.3f}"
 
 
+class Report:
+    """Where the two parts report: plain lines to standard output, or (``markdown``) lines
+    and tables kept for :func:`benchtable.print_markdown` at the end."""
+
+    def __init__(self, markdown: bool) -> None:
+        self.markdown = markdown
+        self.lines: list[str] = []
+        self.tables: list[tuple[Sequence[str], Sequence[Sequence[object]]]] = []
+
+    def line(self, text: str) -> None:
+        """A line of the report, in both forms."""
+        if self.markdown:
+            self.lines.append(text.strip())
+        else:
+            print(text, flush=True)
+
+    def plain(self, text: str) -> None:
+        """A line of the plain form only (a table's row there)."""
+        if not self.markdown:
+            print(text, flush=True)
+
+    def table(self, head: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
+        """A table of the Markdown form (the plain form printed its rows as lines)."""
+        self.tables.append((head, rows))
+
+
 def closed_loop_rate(
     description: RobotDescription,
     params: ControllerParams,
@@ -466,8 +496,9 @@ def closed_loop_rate(
     seconds: float,
     seed: int,
     peer: Callable[[], dict[str, float]] | None,
+    out: Report,
 ) -> None:
-    """Part 1 (module docstring): run, then print the rate, the limit and their ratio."""
+    """Part 1 (module docstring): run, then report the rate, the limit and their ratio."""
     baud = hardware.servo_bus.baud
     run = run_session(
         description,
@@ -494,11 +525,11 @@ def closed_loop_rate(
     advance = float(np.median(run.advance_s[-n:]))
     advance_cpu = float(np.median(run.advance_cpu_s[-n:]))
     read_wire = (w.read_request + w.replies) * 10.0 / baud
-    print(
+    out.line(
         f"1. closed-loop rate through the wires, unpaced (realtime off: a tick starts when the "
         f"last one ends), {span:.1f} s of wall time, {len(intervals)} cycles"
     )
-    print(
+    out.line(
         f"   wire per cycle at {baud / 1e6:g} Mbaud, from the driver's packets: state sync read "
         f"{w.read_request} B + {len(run.servo_ids)} status x "
         f"{codec.STATUS_OVERHEAD + STATE_BLOCK_SIZE} B = {w.replies} B + goal sync write "
@@ -506,44 +537,49 @@ def closed_loop_rate(
         f"{w.polls:.1f} B; {w.total_bytes:.1f} B x 10 bit = {_ms(w.total_bytes * 10.0 / baud)} "
         f"ms + return delays {w.return_delay_s * 1e6:.0f} us = {_ms(w.wire_s)} ms"
     )
-    print(
+    out.line(
         f"   cross-checks: counted on the port in the run {run.counted_bytes_per_cycle:.1f} "
         f"B/cycle, polls {run.polls_per_cycle:.4f}/cycle (plan 1/{w.poll_period}); the "
         f"driver's cycle_wire_s (no polls) {_ms(run.driver_cycle_wire_s)} ms"
     )
-    print(
-        f"   {'rate':<40}{'Hz':>8}{'ratio':>8}   ratio: to the wire limit "
-        f"{limit_hz:.1f} Hz = 1 / {_ms(w.wire_s)} ms"
-    )
+    limit_text = f"to the wire limit {limit_hz:.1f} Hz = 1 / {_ms(w.wire_s)} ms"
+    out.plain(f"   {'rate':<40}{'Hz':>8}{'ratio':>8}   ratio: {limit_text}")
     mean_hz = len(intervals) / span
     rows = [
         ("achieved, median cycle", 1.0 / median),
         ("achieved, mean (stalls included)", mean_hz),
     ]
+    cells = [(label, f"{hz:.1f}", f"{hz / limit_hz:.3f}", limit_text) for label, hz in rows]
     for label, hz in rows:
-        print(f"   {label:<40}{hz:>8.1f}{hz / limit_hz:>8.3f}")
+        out.plain(f"   {label:<40}{hz:>8.1f}{hz / limit_hz:>8.3f}")
     if peer is not None:
         bare = peer()
-        print(
+        own = f"to its own limit {bare['limit_ms']:.3f} ms (no polls)"
+        ratio = f"loop / bare {1.0 / median / bare['rate_hz']:.3f}"
+        cells.append(
+            ("peer: bare bus cycle (bus_cycle.py)", f"{bare['rate_hz']:.1f}",
+             f"{bare['ratio']:.3f}", f"{own}; {ratio}")
+        )  # fmt: skip
+        out.plain(
             f"   {'peer: bare bus cycle (bus_cycle.py)':<40}{bare['rate_hz']:>8.1f}"
-            f"{bare['ratio']:>8.3f}   to its own limit {bare['limit_ms']:.3f} ms (no polls); "
-            f"loop / bare {1.0 / median / bare['rate_hz']:.3f}"
+            f"{bare['ratio']:>8.3f}   {own}; {ratio}"
         )
-    print(
+    out.table(("1. closed-loop rate", "Hz", "ratio", "ratio of what"), cells)
+    out.line(
         f"   median cycle {_ms(median)} ms = tick read..write {_ms(tick)} ms (of which the "
         f"state read's wire {_ms(read_wire)} ms) + plant.advance {_ms(advance)} ms (CPU "
         f"{_ms(advance_cpu)} ms: physics and the emulated servos' loops) + the rest "
         f"{_ms(median - tick - advance)} ms"
     )
-    print(
+    out.line(
         f"   stalls > {STALL_S * 1e3:.0f} ms: {int(stalls.sum())} "
         f"({float(intervals[stalls].sum()):.2f} s, longest "
         f"{float(intervals.max()) * 1e3:.0f} ms); bus {run.bus_stats}"
     )
     ending = run.result.fell if run.result.fell != STOP else None
     if run.result.fault or ending:
-        print(f"   run ended early: {run.result.fault or ending}")
-    print(
+        out.line(f"   run ended early: {run.result.fault or ending}")
+    out.line(
         f"   configured {1.0 / dt:.0f} Hz cycle: wire {_ms(w.wire_s)} ms of {dt * 1e3:g} ms = "
         f"{w.wire_s / dt:.1%} utilisation (idle {_ms(dt - w.wire_s)} ms a cycle)"
     )
@@ -684,8 +720,9 @@ def force_step_latency(
     settle_s: float,
     gap: tuple[float, float],
     seed: int,
+    out: Report,
 ) -> None:
-    """Part 2 (module docstring): run, then print the latency and its floor."""
+    """Part 2 (module docstring): run, then report the latency and its floor."""
     operator = schedule(np.random.default_rng(seed), events, force_n, settle_s, gap)
     expected = operator.at_s[-1] + TAIL_S + 1.0
     run = run_session(
@@ -712,31 +749,48 @@ def force_step_latency(
     n = len(run.goal_s)
     periods = np.diff(run.goal_s[np.isfinite(run.goal_s)])
     carried = run.operator.carried_s - run.operator.applied_s
-    print(
+    out.line(
         f"2. bar force step -> first servo command that reacts: loop paced at {1.0 / dt:.0f} Hz, "
         f"standing, bar force +{0.5 * force_n:g} N (preload), then -+{force_n:g} N along x in "
         f"turn (push envelope {params.push_envelope_n:g} N), holds of {gap[0]:g}..{gap[1]:g} s"
     )
-    print(
+    out.line(
         f"   floor {floor_ms:.3f} ms = the FT 300 stream frame on the wire ({STREAM_FRAME_LENGTH} "
         f"B x 10 bit / {ft.baud} Bd = {frame_s * 1e3:.3f} ms) + one control period "
         f"({dt * 1e3:g} ms)"
     )
-    print(f"   {'':<36}{'n':>5}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'p50/floor':>11}"
-          f"{'p99/floor':>11}")  # fmt: skip
+    out.plain(f"   {'':<36}{'n':>5}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'p50/floor':>11}"
+              f"{'p99/floor':>11}")  # fmt: skip
+    cells = []
     for label, v in (
         ("t0 -> command out (the latency)", lat),
         ("  t0 -> frame in the F/T driver", to_frame),
         ("  frame in the driver -> command out", frame_out),
     ):
         ratios = f"{_pct(v, 50) / floor_ms:>11.3f}{_pct(v, 99) / floor_ms:>11.3f}"
-        print(
+        top = v.max() if v.size else math.nan
+        out.plain(
             f"   {label:<36}{v.size:>5}{_pct(v, 50):>9.2f}{_pct(v, 99):>9.2f}"
-            f"{(v.max() if v.size else math.nan):>9.2f}" + (ratios if v is lat else "")
+            f"{top:>9.2f}" + (ratios if v is lat else "")
         )
+        cells.append(
+            (
+                label.strip() if v is lat else "of which " + label.strip(),
+                f"{v.size}",
+                f"{_pct(v, 50):.2f}",
+                f"{_pct(v, 99):.2f}",
+                f"{top:.2f}",
+                f"{_pct(v, 50) / floor_ms:.3f}" if v is lat else "-",
+                f"{_pct(v, 99) / floor_ms:.3f}" if v is lat else "-",
+            )
+        )
+    out.table(
+        ("2. force step -> command", "n", "p50 ms", "p99 ms", "max ms", "p50/floor", "p99/floor"),
+        cells,
+    )
     missed = [e for e in found if not math.isfinite(e.latency_s)]
     why = ", ".join(sorted({e.why for e in missed}))
-    print(
+    out.line(
         f"   {len(good)}/{len(found)} events measured"
         + (f" ({len(missed)} not: {why})" if missed else "")
         + f"; the reacting command is the first after t0 in {int((late == 0).sum())}, the "
@@ -745,10 +799,10 @@ def force_step_latency(
         f"(t0 is its end) p50 {np.nanmedian(carried) * 1e3:.3f} ms"
     )
     for line in response_check(run, good, description, dt):
-        print(line)
+        out.line(line)
     ending = res.fell if res.fell != STOP else None
     steps = len(res.steps)
-    print(
+    out.line(
         f"   loop: {n} ticks, {res.overruns} overran their deadline "
         f"({res.overruns / max(1, n):.0%}); period p50 {_pct(periods, 50) * 1e3:.2f} ms, "
         f"p99 {_pct(periods, 99) * 1e3:.2f} ms; "
@@ -761,7 +815,7 @@ def force_step_latency(
     if res.overruns > 0.1 * n:
         achieved = _pct(periods, 50)
         slow_floor = (frame_s + achieved) * 1e3
-        print(
+        out.line(
             f"   NOTE: the loop did not hold its {dt * 1e3:g} ms period; with its achieved period "
             f"(p50 {achieved * 1e3:.2f} ms) the floor is {slow_floor:.3f} ms: latency p50 / "
             f"that {_pct(lat, 50) / slow_floor:.3f}, p99 / that {_pct(lat, 99) / slow_floor:.3f}"
@@ -795,9 +849,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pin", action="store_true", help="pin the process to one CPU")
     parser.add_argument("--no-peer", action="store_true", help="skip the bare bus cycle")
     parser.add_argument("--skip", choices=("rate", "latency"), help="skip one part")
+    parser.add_argument(
+        "--markdown", action="store_true", help="print the header line and Markdown tables"
+    )
     args = parser.parse_args(argv)
     if args.events < 2 or not args.seconds > 0 or not 0.5 <= args.gap[0] <= args.gap[1]:
         parser.error("need --events >= 2, --seconds > 0, 0.5 <= --gap LO <= HI")
+    first_line = header(None if argv is None else ["operator_run.py", *argv])
+    out = Report(args.markdown)
     t_start = time.perf_counter()
     description = load_description(ROBOT)
     scenario = load_scenario(SCENARIO)
@@ -811,7 +870,7 @@ def main(argv: list[str] | None = None) -> int:
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if args.pin and cpus:
         os.sched_setaffinity(0, {cpus[-1]})
-    print(
+    out.line(
         f"operator's run through the wires: {ROBOT}, hardware {hardware.name} (Dynamixel "
         f"{hardware.servo_bus.baud / 1e6:g} Mbaud, {hardware.ft_sensor.kind} "
         f"{hardware.ft_sensor.baud} Bd), controller {scenario.controller}, control period "
@@ -822,7 +881,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.skip != "rate":
         peer = None if args.no_peer else _peer(hardware.servo_bus.baud)
         closed_loop_rate(
-            description, params, hardware, dt, physics_dt, args.seconds, args.seed, peer
+            description, params, hardware, dt, physics_dt, args.seconds, args.seed, peer, out
         )
     if args.skip != "latency":
         force_step_latency(
@@ -836,8 +895,13 @@ def main(argv: list[str] | None = None) -> int:
             args.settle,
             (args.gap[0], args.gap[1]),
             args.seed,
+            out,
         )
-    print(f"wall time {time.perf_counter() - t_start:.1f} s; load average {os.getloadavg()[0]:.2f}")
+    out.line(
+        f"wall time {time.perf_counter() - t_start:.1f} s; load average {os.getloadavg()[0]:.2f}"
+    )
+    if args.markdown:
+        print_markdown(first_line, out.tables, [f"- {line}" for line in out.lines])
     return 0
 
 

@@ -1,10 +1,14 @@
 """Runs the paper scenario under each alternative reading of the paper (docs/paper.md, C).
 
 Each row is the 60 s `paper` scenario (or the one given with --scenario) with one choice
-changed; the columns are the figures the acceptance looks at.  The table in docs/paper.md was
-produced by this script.
+changed; the columns are the figures the acceptance looks at, and two of single support
+(phase II, the swing): ``SS ZMP err mm``, the largest distance (mm) of the static ZMP from
+the desired ZMP, and ``pre-landing margin``, the smallest static-ZMP margin (m) in the last
+``PRE_LANDING_S`` of each swing before the foot lands.  The table in
+docs/paper.md was pasted from ``--markdown``.  ``--only`` and ``--duration`` make a quick run.
 
-    .venv/bin/python bench/paper_variants.py [--scenario paper] [--markdown]
+    .venv/bin/python bench/paper_variants.py [--scenario paper] [--markdown] [--only TEXT]
+                                             [--duration S]
 """
 
 from __future__ import annotations
@@ -15,11 +19,17 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+from benchtable import header, print_markdown
+
 from robot_runtime import analysis
 from robot_runtime.control.params import ControllerParams, load_params
 from robot_runtime.description import RobotDescription, load_description
-from robot_runtime.runner import run_scenario
+from robot_runtime.runner import RunResult, run_scenario
 from robot_runtime.scenario import load_scenario
+
+#: The window before each landing (end of phase II) of the pre-landing margin (s).
+PRE_LANDING_S = 0.4
 
 Variant = tuple[
     str,
@@ -47,6 +57,24 @@ def _foot(**kw: Any) -> Callable[[RobotDescription], RobotDescription]:
 def _geometric_rbar(d: RobotDescription) -> Callable[[ControllerParams], ControllerParams]:
     reach = math.hypot(d.upper_arm.length_m, d.forearm.length_m)
     return _p(rbar_e=(-reach, 0.0))
+
+
+def single_support(result: RunResult) -> tuple[float | None, float | None]:
+    """(largest |x_z - x_zd| in single support, phase II (m); smallest static-ZMP margin in
+    the last :data:`PRE_LANDING_S` of each swing (m)); None where the run has no swing."""
+    t = result.column("t")
+    phase = result.column("phase")
+    err = np.abs(result.column("zmp_static_x") - result.column("zmp_desired_x"))
+    margin = result.column("margin_static")
+    swing = phase == 2
+    ss = swing & np.isfinite(err)
+    worst = float(err[ss].max()) if ss.any() else None
+    landings = t[:-1][swing[:-1] & ~swing[1:]]
+    near = np.zeros(t.shape, dtype=bool)
+    for t_land in landings:
+        near |= swing & (t > t_land - PRE_LANDING_S) & (t <= t_land)
+    near &= np.isfinite(margin)
+    return worst, (float(margin[near].min()) if near.any() else None)
 
 
 def variants(d0: RobotDescription) -> list[Variant]:
@@ -83,9 +111,18 @@ def variants(d0: RobotDescription) -> list[Variant]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="paper")
-    parser.add_argument("--markdown", action="store_true", help="print a Markdown table")
+    parser.add_argument(
+        "--markdown", action="store_true", help="print the header line and a Markdown table"
+    )
+    parser.add_argument("--only", help="only the variants whose label contains this text")
+    parser.add_argument("--duration", type=float, help="override the scenario's length (s)")
     args = parser.parse_args()
+    if args.duration is not None and not args.duration > 0:
+        parser.error(f"--duration must be > 0 s, got {args.duration:g}")
+    first_line = header()
     sc = load_scenario(args.scenario)
+    if args.duration is not None:
+        sc = sc.with_duration(args.duration)
     d0 = load_description(sc.robot)
     p0 = load_params(sc.controller)
     if sc.arm_law:
@@ -99,10 +136,15 @@ def main() -> None:
         "margin step min",
         "dyn ZMP min",
         "ZMP in (s/d)",
+        "SS ZMP err mm",
+        "pre-landing margin",
         "status",
     )
     rows = []
-    for label, fd, fp in variants(d0):
+    chosen = [v for v in variants(d0) if args.only is None or args.only in v[0]]
+    if not chosen:
+        parser.error(f"--only {args.only!r} matches no variant")
+    for label, fd, fp in chosen:
         result = run_scenario(fd(d0), fp(p0), sc)
         s = analysis.summarise(result)
         ve, vs = s["mean_tip_velocity_mps"], s["mean_shoulder_velocity_mps"]
@@ -110,6 +152,7 @@ def main() -> None:
         w = s["manipulability_norm"]["double_support"]["min"]
         ms = s["stability_margin_m"]["step"]["min"]
         md = s["zmp_dynamic_min_margin_m"]
+        ss_err, pre_landing = single_support(result)
         rows.append(
             (
                 label,
@@ -120,16 +163,15 @@ def main() -> None:
                 "-" if ms is None else f"{ms:.3f}",
                 "-" if md is None else f"{md:.3f}",
                 f"{s['zmp_static_inside_fraction']:.3f}/{s['zmp_dynamic_inside_fraction']:.3f}",
+                "-" if ss_err is None else f"{ss_err * 1e3:.1f}",
+                "-" if pre_landing is None else f"{pre_landing:.4f}",
                 "fell" if s["fell"] else ("fault" if s["fault"] else "ok"),
             )
         )
         if s["fault"]:
             rows[-1] = (*rows[-1][:-1], "fault: " + str(s["fault"])[:60])
     if args.markdown:
-        print("| " + " | ".join(head) + " |")
-        print("|" + "---|" * len(head))
-        for r in rows:
-            print("| " + " | ".join(r) + " |")
+        print_markdown(first_line, [(head, rows)])
     else:
         widths = [max(len(str(x)) for x in col) for col in zip(head, *rows, strict=False)]
         for r in (head, *rows):

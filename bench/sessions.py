@@ -1,11 +1,16 @@
 """Runs every small14 scenario on the physics sim and prints the table of docs/control_small14.md.
 
-.venv/bin/python bench/sessions.py [--markdown]
+.venv/bin/python bench/sessions.py [--markdown] [--scenario NAME ...] [--duration S]
+
+``--scenario`` and ``--duration`` (s of simulated time, at most each scenario's own) make a
+quick run; the docs' table is of the defaults.
 """
 
 from __future__ import annotations
 
 import argparse
+
+from benchtable import header, print_markdown
 
 from robot_runtime import session
 from robot_runtime.config import Table
@@ -26,8 +31,17 @@ SCENARIOS = (
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--markdown", action="store_true")
+    parser.add_argument(
+        "--markdown", action="store_true", help="print the header line and a Markdown table"
+    )
+    parser.add_argument(
+        "--scenario", action="append", choices=SCENARIOS, help="only these (repeatable)"
+    )
+    parser.add_argument("--duration", type=float, help="cut each run to this long (s)")
     args = parser.parse_args()
+    if args.duration is not None and not args.duration > 0:
+        parser.error(f"--duration must be > 0 s, got {args.duration:g}")
+    first_line = header()
     head = (
         "scenario",
         "status",
@@ -40,9 +54,10 @@ def main() -> None:
         "admittance",
         "RT x",
     )
-    rows = []
-    for name in SCENARIOS:
+    rows: list[tuple[str, ...]] = []
+    for name in args.scenario or SCENARIOS:
         sc = load_scenario(name)
+        duration = sc.duration_s if args.duration is None else min(args.duration, sc.duration_s)
         desc = load_description(sc.robot)
         params = load_params(sc.controller)
         op = parse_operator(
@@ -54,7 +69,7 @@ def main() -> None:
             desc,
             params,
             op,
-            sc.duration_s,
+            duration,
             sc.control_dt_s,
             physics_dt_s=sc.physics_dt_s,
             seed=sc.seed,
@@ -82,14 +97,11 @@ def main() -> None:
             )
         )
     if args.markdown:
-        print("| " + " | ".join(head) + " |")
-        print("|" + "---|" * len(head))
-        for r in rows:
-            print("| " + " | ".join(r) + " |")
+        print_markdown(first_line, [(head, rows)])
     else:
         widths = [max(len(str(x)) for x in col) for col in zip(head, *rows, strict=True)]
-        for r in (head, *rows):
-            print("  ".join(str(x).ljust(w) for x, w in zip(r, widths, strict=True)))
+        for line in (head, *rows):
+            print("  ".join(str(x).ljust(w) for x, w in zip(line, widths, strict=True)))
 
 
 if __name__ == "__main__":

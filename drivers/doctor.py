@@ -62,10 +62,16 @@ class DoctorReport:
             )
         if self.latency_timer_ms is not None:
             out.append(f"  USB latency timer: {self.latency_timer_ms:.0f} ms")
+        if math.isfinite(self.wire_limit_ms) and self.cycle_ms > 0:
+            limit = (
+                f"against a wire limit of {self.wire_limit_ms:.3f} ms "
+                f"(ratio {self.wire_limit_ms / self.cycle_ms:.2f})"
+            )
+        else:
+            limit = "(no wire limit known: the bus's bit rate is not configured)"
         out.append(
             f"  state read: median {self.read_ms:.3f} ms; full cycle (read + goal "
-            f"write) {self.cycle_ms:.3f} ms against a wire limit of "
-            f"{self.wire_limit_ms:.3f} ms (ratio {self.wire_limit_ms / self.cycle_ms:.2f})"
+            f"write) {self.cycle_ms:.3f} ms {limit}"
         )
         out.append(f"  achievable loop rate: {self.predicted_rate_hz:.0f} Hz")
         out += [f"  PROBLEM: {p}" for p in self.problems] or ["  no problem found"]
@@ -129,8 +135,12 @@ def diagnose(
     wire = getattr(bus, "cycle_wire_s", None)
     if callable(wire):
         report.wire_limit_ms = float(wire()) * 1e3
-        write_ms = report.wire_limit_ms - _read_wire_ms(bus)
-        report.cycle_ms = report.read_ms + max(write_ms, 0.0)
+    read_wire_ms = _read_wire_ms(bus)
+    if math.isfinite(report.wire_limit_ms) and math.isfinite(read_wire_ms):
+        # the measured read, plus the wire time of what a cycle sends beyond it
+        report.cycle_ms = report.read_ms + max(report.wire_limit_ms - read_wire_ms, 0.0)
+    elif callable(getattr(bus, "read_wire_s", None)):
+        report.cycle_ms = report.read_ms  # the read polls: it is a whole cycle's transaction
     else:
         report.cycle_ms = report.read_ms * 2.0  # one frame out and one back per actuator, twice
     if report.predicted_rate_hz < control_rate_hz:
@@ -143,7 +153,14 @@ def diagnose(
 
 
 def _read_wire_ms(bus: ServoBus) -> float:
-    """Wire time of the state read alone (ms): the Sync Read and its 14 status packets."""
+    """Wire time of the state read alone (ms): the bus's own figure (``read_wire_s``, e.g.
+    MIT CAN, whose read with torque off polls every actuator), else a Dynamixel Sync Read and
+    its status packets; NaN for a bus that knows no wire time."""
+    own = getattr(bus, "read_wire_s", None)
+    if callable(own):
+        return float(own()) * 1e3
+    if not callable(getattr(bus, "cycle_wire_s", None)):
+        return math.nan
     from drivers.dynamixel import codec
 
     n = len(bus.joint_names)

@@ -40,6 +40,15 @@ VOLTAGE_RANGE_V: dict[str, tuple[float, float]] = {
 SOFT_START_SPEED = 0.2
 #: The soft start is done when every joint is this close to its goal (rad).
 SOFT_START_TOLERANCE_RAD = 0.05
+#: A horizontal bar force (N, world frame) at the tare above this warns: the tare takes it for
+#: zero, so once the bar is let go the controller reads it as a push the other way.  0.1 N is a
+#: quarter of small14's push envelope (0.43 N) and 10 counts of an FT 300; at small14's tip
+#: damping (25 N·s/m) it drifts the arm tip 4 mm/s.
+TARE_WARN_N = 0.1
+#: A load at the tare of this fraction of the controller's push envelope (the largest steady
+#: push it follows) or more refuses: the bias alone would be half the largest push, and the
+#: robot would walk by itself once the bar is let go.
+TARE_REFUSE_FRACTION = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,6 +93,14 @@ def expected_servos(description: RobotDescription) -> dict[str, tuple[int, str |
 # ---------------------------------------------------------------------- step 1 and 2
 
 
+def _device_words(kind: str, where: str, exc: HalError) -> str:
+    """``"<kind> <where>: <what happened>"``, naming the port once: the driver's own device
+    name (which names it too) is left out, and so is ``where`` when the words already say it."""
+    if where and where in exc.message:
+        return f"{kind}: {exc.message}"
+    return f"{kind} {where}: {exc.message}"
+
+
 def open_ports(
     hardware: HardwareConfig,
     expected: Mapping[str, tuple[int, str | None]],
@@ -105,11 +122,12 @@ def open_ports(
             raw = scanner(sb.interface, sb.channel, ids, bitrate=sb.bitrate, timeout_s=timeout_s)
             found = [Found(int(a.motor_id)) for a in raw]
     except HalError as exc:
-        return StepResult(name, False, f"servo bus {where}: {exc}"), []
+        return StepResult(name, False, _device_words("servo bus", where, exc)), []
     try:
         sensor.configure()
     except HalError as exc:
-        return StepResult(name, False, f"F/T sensor {hardware.ft_sensor.port}: {exc}"), found
+        words = _device_words("F/T sensor", hardware.ft_sensor.port, exc)
+        return StepResult(name, False, words), found
     return (
         StepResult(
             name,
@@ -326,3 +344,42 @@ def soft_start(
         f"torque on; moved to the initial pose in {clock() - t0:.1f} s at "
         f"{speed:.0%} speed (largest error {float(np.max(err)):.3f} rad)",
     )
+
+
+# ---------------------------------------------------------------------- step 8
+
+
+def check_bar_load(force_n: FloatArray, envelope_n: float) -> StepResult:
+    """Step 8, just before the tare: the bar force ``force_n`` (N, world frame, on the robot,
+    (x forward, y left, z up), the mean of what the tare is about to take for zero).  Its
+    horizontal part must be small: from :data:`TARE_WARN_N` it warns, from
+    :data:`TARE_REFUSE_FRACTION` of ``envelope_n`` (the controller's push envelope, N; ``inf``:
+    none known, never refuses) it refuses.  The vertical part is not judged: it holds the
+    weight of whatever hangs on the sensor, which the tare is there to cancel.  This assumes
+    the sensor's own zero (its calibration's bias) is current."""
+    name = "F/T load"
+    fx, fy = float(force_n[0]), float(force_n[1])
+    if not (math.isfinite(fx) and math.isfinite(fy)):
+        return StepResult(name, False, "the F/T sensor gave no finite reading to tare")
+    horizontal = math.hypot(fx, fy)
+    load = f"{abs(fx):.2f} N" + ("" if abs(fx) < 0.005 else " forward" if fx > 0 else " backward")
+    if abs(fy) >= 0.5 * TARE_WARN_N:
+        load += f" and {abs(fy):.2f} N to the {'left' if fy >= 0 else 'right'}"
+    refuse_n = TARE_REFUSE_FRACTION * envelope_n
+    if horizontal >= refuse_n:
+        return StepResult(
+            name,
+            False,
+            f"the bar is loaded: {load} ({horizontal:.2f} N, the limit is {refuse_n:.2f} N, half "
+            f"the controller's push envelope {envelope_n:.2f} N); the tare would take it for "
+            "zero: let go of the bar and start again (torque turned off)",
+        )
+    if horizontal >= TARE_WARN_N:
+        return StepResult(
+            name,
+            True,
+            f"warning: the bar is loaded: {load} ({horizontal:.2f} N, over {TARE_WARN_N:.2f} N) "
+            "is taken for zero by the tare: once let go, the controller reads it as a push the "
+            "other way",
+        )
+    return StepResult(name, True, f"bar unloaded: {load} ({horizontal:.2f} N) before the tare")

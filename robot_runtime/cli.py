@@ -47,8 +47,12 @@ def _seed(text: str) -> int:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="robot-runtime",
-        description="Runtime for the 14-DOF humanoid of Inoue et al. (Mobile Manipulation of "
-        "Humanoids): headless simulation of the paper's controller.",
+        description="Hardware-in-the-loop runtime for the 14-DOF humanoid of Inoue et al. "
+        "(Mobile Manipulation of Humanoids), driven by the paper's controller: simulate it "
+        "headless (sim), stand up the emulated robot behind byte-exact device emulators "
+        "(emulate), bring up and drive the real robot (scan, bus-doctor, calibrate, run), split "
+        "body and brain over zenoh (body, brain, estop, status), watch it live (dashboard), "
+        "and record and replay runs (record, replay).",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -109,13 +113,13 @@ def _parser() -> argparse.ArgumentParser:
         "--cmd-timeout-ms",
         type=_positive_ms,
         metavar="MS",
-        help="with --split: the body's command watchdog (default 100 ms)",
+        help="with --split: the body's command watchdog (default 250 ms)",
     )
     sim.add_argument(
         "--state-timeout-ms",
         type=_positive_ms,
         metavar="MS",
-        help="with --split: the brain's limit on the body's silence (default 150 ms)",
+        help="with --split: the brain's limit on the body's silence (default 300 ms)",
     )
 
     emu = sub.add_parser(
@@ -123,7 +127,12 @@ def _parser() -> argparse.ArgumentParser:
         help="stand up the emulated robot: MuJoCo behind byte-exact device emulators",
         description="Start the emulated robot (the physics sim behind byte-exact emulators of "
         "the devices in --hardware), print one JSON line with its serial ports and CAN "
-        "channels, and run in real time until SIGINT or SIGTERM.",
+        "channels, and run in real time until SIGINT or SIGTERM.  The robot waits on its "
+        "stand (held in its starting pose) until a run takes control: the moment the last "
+        "servo on the bus gets torque on (in `robot-runtime run`, the start of the soft "
+        "start, a few ticks before the F/T tare).  The scenario's push and every "
+        "--fault ...@T count from that moment; a fault without @T is there from the start.  "
+        "The moment is printed on standard error.",
     )
     emu.add_argument("--robot", default="small14", help="robot name or TOML path")
     emu.add_argument("--hardware", required=True, help="hardware config name or TOML path")
@@ -139,7 +148,8 @@ def _parser() -> argparse.ArgumentParser:
         default=[],
         metavar="SPEC",
         help="inject a fault, e.g. heat:J3@5, overheat:J3@5, crc:1%%, drop:J7@3, ft_stop@8, "
-        "bus_gone@10 (repeatable; grammar in docs/drivers.md)",
+        "bus_gone@10; @T is T seconds after a run takes control, no @T: from the start "
+        "(repeatable; grammar in docs/drivers.md)",
     )
     emu.add_argument("--seed", type=_seed, default=0, help="seed of the random faults")
     emu.add_argument("--ports-file", type=Path, help="also write the JSON line to this file")
@@ -269,15 +279,16 @@ def _add_remote_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]
         help="run the body (HAL, safety, physics in simulation) and serve it over zenoh",
         description="Run the body next to the robot: publish its STATE each cycle, apply "
         "the brain's commands through the safety stage and the command watchdog, serve "
-        "enable/disable/estop/clear_estop/tare/status.",
+        "enable/disable/estop/clear_estop/tare/status/reset.",
     )
     add_body_arguments(body)
     brain = sub.add_parser(
         "brain",
         help="run the controller against a body over zenoh and write what sim writes",
-        description="Connect to the body at --connect, run the scenario's controller on it "
-        "(the body paces the loop), write summary.json (with a link section), the trace and "
-        "the plots into --out. Exit 1 when the body goes away.",
+        description="Connect to the body at --connect (or the --zenoh-config file's endpoint), "
+        "drive its robot with the scenario's controller (the body paces the loop), write "
+        "summary.json (with a link section), the trace and the plots into --out. Exit 1 when "
+        "the body goes away.",
     )
     brain_cli.add_brain_arguments(brain)
     helps = {
@@ -287,6 +298,8 @@ def _add_remote_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]
         "clear-estop": "clear the body's latched e-stop (torque stays off until enable)",
         "tare": "tare the body's F/T sensor",
         "status": "print the body's status (JSON)",
+        "reset": "put the simulated body's robot back in its initial standing pose (torque "
+        "off: enable after it); refused by an emulated or real robot",
     }
     for name, text in helps.items():
         brain_cli.add_service_arguments(sub.add_parser(name, help=text, description=text))
@@ -505,7 +518,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         dt,
         hip,
         q0,
-        EmulatedOptions(physics_dt_s=physics_dt, seed=args.seed, faults=faults),
+        EmulatedOptions(physics_dt_s=physics_dt, seed=args.seed, faults=faults, stand=True),
     )
     stop = threading.Event()
     try:
@@ -528,7 +541,16 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
             timer = threading.Timer(args.duration, stop.set)
             timer.daemon = True
             timer.start()
-        wait_forever(stop, robot, dt)
+
+        def _control(t: float) -> None:
+            print(
+                f"emulate: a run took control at {t:.2f} s (every servo torque on): the stand "
+                "let go; the operator's push and the @T faults count from now",
+                file=sys.stderr,
+                flush=True,
+            )
+
+        wait_forever(stop, robot, dt, on_control=_control)
         if timer is not None:
             timer.cancel()
     finally:
@@ -613,6 +635,17 @@ def _hardware_from(args: argparse.Namespace) -> HardwareConfig:
     if interface is not None:
         hw = replace(hw, servo_bus=replace(hw.servo_bus, interface=interface))
     if args.emulated is None:
+        placeholders = hw.emulated_placeholders()
+        if placeholders:
+            key, value = placeholders[0]
+            raise ConfigError(
+                hw.source,
+                key,
+                value,
+                f"{hw.name} is an emulated hardware config: pass --emulated PORTS.json, the "
+                f"file `robot-runtime emulate --hardware {hw.name} --ports-file PORTS.json` "
+                "writes",
+            )
         return hw
     try:
         info = json.loads(args.emulated.read_text().splitlines()[0])
@@ -648,21 +681,35 @@ def _cmd_bus_doctor(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from calib import fileio, procedures
     from calib.model import calibration_from_description
+    from robot_runtime import terminal
     from robot_runtime.description import load_description
     from robot_runtime.session import make_hardware_body
 
     description = load_description(args.robot)
-    hw = _hardware_from(args)
-    if args.calib.exists():
-        calibration = fileio.load_calibration(args.calib, description)
-    else:
+    if args.what == "servos" and not args.calib.exists():
+        # a first calibration: start from the description's zero pose and limits
         calibration = calibration_from_description(description, description.name)
+    else:  # verify and ft need the file: a missing one is bad input (exit 2)
+        calibration = fileio.load_calibration(args.calib, description)
+    if args.what != "verify" and not args.yes:  # before any port is opened
+        question = "that the bar is unloaded" if args.what == "ft" else "the zero pose"
+        terminal.require_terminal(question)
+    if args.what == "servos" and not args.zero_only:
+        terminal.require_terminal(
+            "the end of each joint's range sweep (Enter)",
+            "run it on a terminal, or pass --zero-only to keep the recorded ranges",
+        )
+    hw = _hardware_from(args)
 
     def confirm(question: str) -> bool:
         if args.yes:
             print(f"{question} [yes: --yes]")
             return True
-        return input(f"{question} [y/N] ").strip().lower() in ("y", "yes")
+        try:
+            answer = input(f"{question} [y/N] ")
+        except EOFError:  # Ctrl-D at the prompt: no
+            return False
+        return answer.strip().lower() in ("y", "yes")
 
     tty = sys.stdout.isatty()
 
@@ -746,7 +793,7 @@ def _cmd_configs(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-_SERVICE_COMMANDS = ("enable", "disable", "estop", "clear-estop", "tare", "status")
+_SERVICE_COMMANDS = ("enable", "disable", "estop", "clear-estop", "tare", "status", "reset")
 
 
 def _cmd_body(args: argparse.Namespace) -> int:

@@ -63,10 +63,12 @@ class HalError(RobotRuntimeError):
 
     Attributes:
         device: the device or port, e.g. ``"servo bus /dev/ttyUSB0"`` or ``"F/T sensor"``.
+        message: what happened, without the device (``str()`` is ``"device: message"``).
     """
 
     def __init__(self, device: str, message: str) -> None:
         self.device = device
+        self.message = message
         super().__init__(f"{device}: {message}")
 
 

@@ -40,6 +40,9 @@ from robot_runtime.config import Table, load_toml, resolve
 SERVO_BUS_KINDS = ("dynamixel", "mitcan")
 FT_KINDS = ("ft300", "dynpick")
 CAN_INTERFACES = ("slcan", "socketcan", "virtual", "pcan", "kvaser", "serial")
+#: The port (and CAN channel) of an emulated hardware config: a running ``robot-runtime
+#: emulate`` gives the real ones (``--emulated PORTS.json``).
+EMULATED_PORT = "emulated"
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,6 +98,15 @@ class HardwareConfig:
             bus = replace(bus, channel=can_channel)
         ft = self.ft_sensor if ft_port is None else replace(self.ft_sensor, port=ft_port)
         return replace(self, servo_bus=bus, ft_sensor=ft)
+
+    def emulated_placeholders(self) -> list[tuple[str, str]]:
+        """``(key, value)`` of every port still :data:`EMULATED_PORT` (the emulator's to
+        give), e.g. ``[("servo_bus.port", "emulated")]``."""
+        sb = self.servo_bus
+        keys = [("servo_bus.port", sb.port)] if sb.kind == "dynamixel" else []
+        keys += [("servo_bus.channel", sb.channel)] if sb.kind != "dynamixel" else []
+        keys.append(("ft_sensor.port", self.ft_sensor.port))
+        return [(k, v) for k, v in keys if v == EMULATED_PORT]
 
 
 def load_hardware(name_or_path: str) -> HardwareConfig:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from robot_runtime import bringup
+from robot_runtime import bringup, pacing, terminal
 from robot_runtime.argtypes import add_hardware_arguments
 from robot_runtime.argtypes import duration as positive_duration
 from robot_runtime.body import Body, BodyEvent
@@ -33,12 +33,14 @@ from robot_runtime.errors import ConfigError
 from robot_runtime.hardware import HardwareConfig
 from robot_runtime.loop import (
     FT_TIMEOUT_S,
+    BarForceEstimator,
     BodyWrapper,
     LoopResult,
+    SensorMount,
     TruthSample,
     trace_columns,
 )
-from robot_runtime.transport.link import DEFAULT_ENDPOINT
+from robot_runtime.transport.link import DEFAULT_ENDPOINT, LinkSettings
 
 FloatArray = NDArray[np.float64]
 
@@ -78,10 +80,10 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--listen",
-        default=DEFAULT_ENDPOINT,
         metavar="ENDPOINT",
         help="serve the e-stop, disable and status services here while the robot is under "
-        f"torque, for `robot-runtime estop --connect ENDPOINT` (default {DEFAULT_ENDPOINT})",
+        "torque, for `robot-runtime estop --connect ENDPOINT` (default: the --zenoh-config "
+        f"file's, else {DEFAULT_ENDPOINT})",
     )
     parser.add_argument(
         "--no-listen", action="store_true", help="serve no services (Ctrl-C stops the run)"
@@ -167,6 +169,16 @@ class StopRequestedError(Exception):
     """A service call asked the run to stop while it was not in control yet (soft start)."""
 
 
+def link_settings(args: argparse.Namespace) -> LinkSettings:
+    """Where ``run`` serves its services: ``--listen`` > the ``--zenoh-config`` file's listen
+    endpoints > ``tcp/127.0.0.1:7447`` (loopback)."""
+    return LinkSettings(
+        listen=(args.listen,) if args.listen else (),
+        config_file=args.zenoh_config,
+        default_listen=(DEFAULT_ENDPOINT,),
+    )
+
+
 class RunServices:
     """The services of a running ``robot-runtime run`` (the body node's keys and messages, so
     ``robot-runtime estop|disable|status --connect ENDPOINT`` work against it).
@@ -198,12 +210,11 @@ class RunServices:
             ConfigError, LinkError: a bad endpoint or zenoh file, or the endpoint is taken.
         """
         from robot_runtime.transport.keys import SERVICES, Keys
-        from robot_runtime.transport.link import Link, LinkSettings, ServiceQueue
+        from robot_runtime.transport.link import Link, ServiceQueue
 
         if args.zenoh_config is not None and not args.zenoh_config.is_file():
             raise ConfigError(str(args.zenoh_config), "", None, "no such zenoh config file")
-        settings = LinkSettings(listen=(args.listen,), config_file=args.zenoh_config)
-        link = Link(settings, Keys.for_robot(robot, args.prefix), "body")
+        link = Link(link_settings(args), Keys.for_robot(robot, args.prefix), "body")
         calls = ServiceQueue()
         try:
             link.serve(SERVICES, calls)
@@ -216,7 +227,7 @@ class RunServices:
     @property
     def where(self) -> str:
         """Endpoint and prefix, for the operator."""
-        return f"{', '.join(self.link.settings.listen)} (prefix {self.link.keys.prefix})"
+        return f"{', '.join(self.link.listening)} (prefix {self.link.keys.prefix})"
 
     def poll(self) -> None:
         """Answer every queued call (the loop's thread)."""
@@ -305,6 +316,30 @@ def status_printer(
     return hook
 
 
+def bar_force_before_tare(
+    body: Body, mount: SensorMount, dt: float, samples: int = 20
+) -> FloatArray:
+    """The bar force (N, world frame, on the robot: x forward, y left, z up) the tare at the
+    start of control is about to take for zero: the mean of ``samples`` reads while the servos
+    hold their pose (each read followed by a hold write of period ``dt`` s, as the loop's tare
+    does); NaN where the sensor gave nothing finite.
+
+    Raises:
+        HalError: a device failed while reading or holding.
+    """
+    from robot_runtime.errors import ControlError
+
+    est = BarForceEstimator(mount)
+    for _ in range(samples):
+        est.add_tare_sample(body.read())
+        body.write(body.safety.last_sent, dt)
+    try:
+        f0, _ = est.tare()
+    except ControlError:
+        return np.full(3, math.nan)
+    return np.asarray(mount.sign * f0, dtype=np.float64)
+
+
 def _after_fault_words(
     result: LoopResult, latched: str | None, hardware: HardwareConfig
 ) -> list[str]:
@@ -329,6 +364,12 @@ def _after_fault_words(
     return lines
 
 
+def _bus_retries(bus: Any) -> int | None:
+    """Transactions the servo bus has sent again so far (``None``: it does not count them)."""
+    retries = getattr(getattr(bus, "stats", None), "retries", None)
+    return retries if isinstance(retries, int) else None
+
+
 def run_operator(args: argparse.Namespace) -> int:
     """``robot-runtime run``; returns the exit status (0 ok, 1 fault in the run, 2 refused)."""
     from robot_runtime import report, session
@@ -343,6 +384,8 @@ def run_operator(args: argparse.Namespace) -> int:
     from robot_runtime.registry import bus_doctor, servo_scanner
 
     out = print
+    if not args.yes:  # before any port is opened: nobody could answer the tare's question
+        terminal.require_terminal("that the bar is unloaded (the F/T tare)")
     description = load_description(args.robot)
     controller_name = args.controller or "small14"
     dt = 0.005
@@ -465,6 +508,17 @@ def run_operator(args: argparse.Namespace) -> int:
             if services is not None:
                 services.close()
             return EXIT_FAULT
+        try:
+            load = bar_force_before_tare(body, SensorMount.for_description(description), dt)
+        except HalError as exc:
+            load = np.full(3, math.nan)
+            out(f"  (F/T load: {exc})")
+        step = bringup.check_bar_load(load, params.push_envelope_n)
+        if not step.ok:
+            if services is not None:
+                services.close()
+            return refuse(step)
+        out(step.line())
 
     except BaseException:
         body.close_quietly()  # Ctrl-C or an error during the bring-up: torque off
@@ -524,6 +578,7 @@ def run_operator(args: argparse.Namespace) -> int:
             serve()
 
     result = None
+    retries0 = _bus_retries(body.bus)
     try:
         result = run_closed_loop(
             description,
@@ -558,16 +613,26 @@ def run_operator(args: argparse.Namespace) -> int:
         summary = session.summarise_session(result, params, description.name, scenario_name, dt)
     summary["hardware"] = hardware.name
     summary["bringup"] = "ok"
+    retries1 = _bus_retries(body.bus)
+    rate = pacing.rate_report(
+        result, dt, None if retries0 is None or retries1 is None else retries1 - retries0
+    )
+    summary["rate"] = rate.as_dict()
     written = [
         report.write_summary(folder, summary),
         session.write_session_trace(folder, result, args.trace_format),
     ]
     status = summary["status"]
-    out(
-        f"{'✓' if status == 'ok' else '✗'} run: {status}, {summary['duration_s']:.1f} s, "
-        f"{summary['step_count']} steps"
-        + (f"; fault: {summary['fault']}" if summary["fault"] else "")
-    )
+    ran = f"{summary['duration_s']:.1f} s, {summary['step_count']} steps"
+    if status == "ok" and not rate.kept:  # not ok, not a fault: exit status 0 (issue 12)
+        out(f"⚠ run: did not keep its rate, {ran}: {rate.words()}")
+    else:
+        out(
+            f"{'✓' if status == 'ok' else '✗'} run: {status}, {ran}"
+            + (f"; fault: {summary['fault']}" if summary["fault"] else "")
+        )
+        if not rate.kept:
+            out(f"  ⚠ the rate was not kept either: {rate.words()}")
     for line in _after_fault_words(result, body.bus.fault_joint, hardware):
         out(line)
     out(f"  results in {folder}/: " + ", ".join(p.name for p in written))

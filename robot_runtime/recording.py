@@ -206,6 +206,34 @@ def encode_file_header(header: dict[str, Any]) -> bytes:
     return MAGIC + _FILE_HEADER.pack(FORMAT_VERSION, 0, len(blob), zlib.crc32(blob)) + blob
 
 
+#: The keys of a header that say what the run was: the robot, the controller's parameters,
+#: the scenario and the loop's settings (what replay rebuilds the run from).  A brain serves
+#: them on ``P/info/brain`` (:func:`run_info`), and ``record --connect`` writes what it got
+#: as a ``brain_info`` event, so its recording replays without ``--scenario``.
+RUN_KEYS = (
+    "robot",
+    "robot_file",
+    "robot_sha256",
+    "joint_names",
+    "columns_crc",
+    "controller",
+    "params",
+    "scenario",
+    "control_dt_s",
+    "duration_s",
+    "seed",
+    "mount",
+    "tare_samples",
+    "ft_timeout_s",
+)
+
+
+def run_info(header: dict[str, Any]) -> dict[str, Any]:
+    """The :data:`RUN_KEYS` of a header (:func:`make_header`): a brain's description of its
+    run, small enough for one ACK (a few kB)."""
+    return {key: header.get(key) for key in RUN_KEYS}
+
+
 # ------------------------------------------------------------------------------- writer
 
 

@@ -3,6 +3,10 @@
 ``record --connect ENDPOINT --out FILE`` writes every message of a robot (STATE, COMMAND,
 TELEMETRY, both HEALTH streams, presence changes) to FILE until ``--duration`` seconds passed
 or SIGINT/SIGTERM, then prints per-stream counts and the sequence numbers missing.
+The recorder also asks each brain that appears what its run is (robot, scenario, controller
+parameters, control period) and stores the answer, so ``replay FILE`` needs no more; a file
+without it (an older recorder, a brain that did not answer) replays with ``--scenario NAME``
+(and ``--controller NAME``), and replay says so when they are missing.
 ``replay FILE`` re-runs the recorded controller on the recorded observations and checks it
 issues the recorded commands bit for bit (``docs/recording.md``).
 
@@ -60,8 +64,8 @@ def add_record_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--scenario",
-        help="the scenario the brain runs (its control rate and controller go into the "
-        "header, so the recording can be replayed)",
+        help="the scenario the brain runs, into the header (not needed: the brain describes "
+        "its run to the recorder; for a brain that does not)",
     )
     p.add_argument("--controller", help="the brain's controller, if not the scenario's")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
@@ -174,6 +178,17 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--export", type=Path, metavar="FILE.rrd", help="write the replay as a rerun file"
     )
+    p.add_argument(
+        "--scenario",
+        metavar="NAME",
+        help="the scenario the recorded brain ran, for a recording that does not say (its "
+        "control rate and controller); replaces what the recording says",
+    )
+    p.add_argument(
+        "--controller",
+        metavar="NAME",
+        help="the controller the recorded brain ran, if not the scenario's (same rule)",
+    )
     p.add_argument("--quiet", action="store_true", help="print nothing but the verdict")
 
 
@@ -205,7 +220,12 @@ def run_replay(args: argparse.Namespace) -> int:
                 _error(f"--dashboard {target}: {exc}")
                 return EXIT_USAGE
         try:
-            report = replay(rec, attachment.on_tick if attachment is not None else None)
+            report = replay(
+                rec,
+                attachment.on_tick if attachment is not None else None,
+                scenario=args.scenario,
+                controller=args.controller,
+            )
         finally:
             if attachment is not None:
                 attachment.close()
@@ -215,7 +235,7 @@ def run_replay(args: argparse.Namespace) -> int:
     if rec.tail is not None:
         print(f"robot-runtime: {args.file}: {rec.tail}", file=sys.stderr)
     if not args.quiet:
-        h = rec.header
+        h = report.header or rec.header
         print(
             f"{args.file}: {h.get('robot')} / {h.get('scenario')} ({h.get('source')}, "
             f"{h.get('clock')}), {_kib(rec.size_bytes)}, "

@@ -2,8 +2,10 @@
 
 The run is rebuilt from the recording alone (``docs/recording.md``): the robot (its file, as
 the header names it), the controller's parameters (the header's JSON), the control period,
-the F/T mount and the tare count.  :func:`robot_runtime.loop.run_closed_loop` then runs
-unchanged on two stand-ins:
+the F/T mount and the tare count.  A ``record --connect`` file carries them in the
+``brain_info`` event the recorder got from the brain (:func:`run_header`); an older file
+without them replays when told the scenario (and controller), else says what to pass.
+:func:`robot_runtime.loop.run_closed_loop` then runs unchanged on two stand-ins:
 
 - :class:`ReplayBody` returns the recorded observations in order, the tare samples first:
   the STATE each recorded COMMAND answers (its ``state_seq``), so the k-th read is exactly
@@ -34,7 +36,7 @@ from numpy.typing import NDArray
 from robot_runtime.body import BodyEvent, Observation
 from robot_runtime.errors import CommunicationError, ConfigError, MessageError, RecordingError
 from robot_runtime.hal import JointStates, Wrench
-from robot_runtime.recording import Recording, params_from_json
+from robot_runtime.recording import RUN_KEYS, Recording, make_header, params_from_json
 from robot_runtime.safety import SafetyLimits, SafetyStage
 from robot_runtime.transport import messages as msg
 
@@ -82,6 +84,95 @@ def _require(header: dict[str, Any], key: str, path: str, why: str) -> Any:
     if value is None:
         raise RecordingError(path, f"the header has no {key!r}: {why}")
     return value
+
+
+#: Keys whose disagreement between the header and the brain's own words is worth a note.
+_NOTED_KEYS = ("scenario", "controller", "control_dt_s", "params")
+
+
+def run_header(
+    rec: Recording, scenario: str | None = None, controller: str | None = None
+) -> tuple[dict[str, Any], list[str]]:
+    """The header replay rebuilds the run from, and notes on where it came from.
+
+    In order of precedence: ``scenario``/``controller`` (the replay command's flags), the
+    first ``brain_info`` event (what the brain said it ran), the file's header.
+
+    Raises:
+        RecordingError: the flags name an unknown scenario or controller.
+    """
+    path = str(rec.path)
+    header = dict(rec.header)
+    notes: list[str] = []
+    info = next(
+        (e["info"] for e in rec.events() if e.get("event") == "brain_info" and isinstance(
+            e.get("info"), dict)),
+        None,
+    )  # fmt: skip
+    if info is not None:
+        for key in RUN_KEYS:
+            value = info.get(key)
+            if value is None:
+                continue
+            old = header.get(key)
+            if old is not None and old != value and key in _NOTED_KEYS:
+                notes.append(
+                    f"the header's {key} ({_short(old)}) is not what the brain ran "
+                    f"({_short(value)}): the brain's is replayed"
+                )
+            header[key] = value
+    if scenario is None and controller is None:
+        return header, notes
+    from robot_runtime.control.params import load_params
+    from robot_runtime.scenario import load_scenario
+
+    try:
+        sc = load_scenario(scenario) if scenario is not None else None
+        name = controller or (sc.controller if sc is not None else None)
+        params = load_params(name) if name is not None else None
+    except ConfigError as exc:
+        raise RecordingError(path, f"cannot replay with it: {exc}") from None
+    description = load_description_of(Recording(rec.path, header, [], None, 0), notes)
+    told = make_header(
+        description,
+        prefix=str(header.get("prefix") or ""),
+        source="replay",
+        params=params,
+        scenario=sc.name if sc is not None else None,
+        control_dt_s=sc.control_dt_s if sc is not None else None,
+        duration_s=sc.duration_s if sc is not None else None,
+        seed=sc.seed if sc is not None else None,
+    )
+    for key in ("scenario", "control_dt_s", "duration_s", "seed", "controller", "params"):
+        value = told[key]
+        if value is None:
+            continue
+        old = header.get(key)
+        if old is not None and old != value and key in _NOTED_KEYS:
+            notes.append(
+                f"the recording's {key} ({_short(old)}) is replaced by the command line's "
+                f"({_short(value)})"
+            )
+        header[key] = value
+    return header, notes
+
+
+def _short(value: object) -> str:
+    text = repr(value) if not isinstance(value, dict) else "other parameters"
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _missing_run(header: dict[str, Any]) -> str | None:
+    """What to pass when the header lacks the controller or the control period, or ``None``."""
+    if header.get("params") is not None and header.get("control_dt_s") is not None:
+        return None
+    if header.get("control_dt_s") is None:
+        return (
+            "the recording has no scenario (recorded without the brain's description of its "
+            "run); pass --scenario NAME (and --controller NAME if the brain ran another "
+            "controller than the scenario's)"
+        )
+    return "the recording has no controller parameters; pass --controller NAME (or --scenario NAME)"
 
 
 def extract_inputs(rec: Recording) -> ReplayInputs:
@@ -292,6 +383,7 @@ class ReplayReport:
         notes: what was skipped, in words.
         wall_s: wall time of the replay loop (s); simulated_s: control time replayed (s).
         result: the replay's loop result (its trace has the replayed rows).
+        header: the header the run was rebuilt from (:func:`run_header`).
     """
 
     path: Path
@@ -304,6 +396,7 @@ class ReplayReport:
     wall_s: float
     simulated_s: float
     result: LoopResult
+    header: dict[str, Any] = field(default_factory=dict)
 
     @property
     def speed(self) -> float:
@@ -356,31 +449,40 @@ def _first_difference(
 
 
 def replay(
-    rec: Recording, on_tick: Callable[[NDArray[np.float64]], None] | None = None
+    rec: Recording,
+    on_tick: Callable[[NDArray[np.float64]], None] | None = None,
+    *,
+    scenario: str | None = None,
+    controller: str | None = None,
 ) -> ReplayReport:
     """Re-run the recorded controller on the recorded observations; compare its commands.
     ``on_tick`` gets each replayed trace row (a dashboard or an .rrd export).
+    ``scenario``/``controller`` (names or TOML paths) say what the recording does not (an
+    old ``record --connect`` file), or replace what it says (see :func:`run_header`).
 
     Raises:
-        RecordingError: the header lacks what replay needs (parameters, control period,
-            robot), or the recording has no usable run.
+        RecordingError: the header lacks what replay needs (parameters, control period:
+            the words say what to pass; robot), or the recording has no usable run.
     """
     from robot_runtime.control.paper import PaperController
     from robot_runtime.loop import SensorMount, run_closed_loop
     from robot_runtime.model.sagittal import SagittalModel
 
     path = str(rec.path)
-    h = rec.header
+    h, header_notes = run_header(rec, scenario, controller)
+    missing = _missing_run(h)
+    if missing is not None:
+        raise RecordingError(path, missing)
+    rec = Recording(rec.path, h, rec.records, rec.tail, rec.size_bytes)
     inputs = extract_inputs(rec)
-    notes = list(inputs.notes)
+    notes = header_notes + list(inputs.notes)
     description = load_description_of(rec, notes)
-    why = "it was recorded without the run's controller (record --scenario/--controller)"
-    params = params_from_json(_require(h, "params", path, why), path)
-    dt = float(_require(h, "control_dt_s", path, why))
+    params = params_from_json(h["params"], path)
+    dt = float(h["control_dt_s"])
     mount = SensorMount(**_require(h, "mount", path, "the F/T mount is unknown"))
     body = ReplayBody(inputs.states, description, inputs.resync_rad)
     plant = ReplayPlant(body)
-    controller = PaperController(SagittalModel.from_description(description), params)
+    paper = PaperController(SagittalModel.from_description(description), params)
     wall0 = time.perf_counter()
     result = run_closed_loop(
         description,
@@ -390,7 +492,7 @@ def replay(
         mount,
         inputs.ticks * dt,
         dt,
-        controller=controller,
+        controller=paper,
         tare_samples=inputs.tare_samples,
         ft_timeout_s=float(h.get("ft_timeout_s", 0.2)),
         on_tick=on_tick,
@@ -454,4 +556,5 @@ def replay(
         wall,
         ticks * dt,
         result,
+        h,
     )

@@ -59,11 +59,12 @@ def run_reboot(args: argparse.Namespace) -> int:
     """``robot-runtime reboot``; returns the exit status (see the module docstring)."""
     from robot_runtime.cli import _hardware_from
     from robot_runtime.description import load_description
+    from robot_runtime.hardware import load_hardware
     from robot_runtime.session import make_hardware_body
 
     description = load_description(args.robot)
-    hardware = _hardware_from(args)
-    if hardware.servo_bus.kind != "dynamixel":
+    # what needs no port first: the bus kind, the joints; then the ports
+    if load_hardware(args.hardware).servo_bus.kind != "dynamixel":
         print(f"✗ reboot: {MIT_POWER_CYCLE}")
         return EXIT_FAULT
     joints = list(description.joint_names) if args.all else list(args.joint)
@@ -75,6 +76,7 @@ def run_reboot(args: argparse.Namespace) -> int:
             ", ".join(unknown),
             f"unknown joint; {description.name} has {', '.join(description.joint_names)}",
         )
+    hardware = _hardware_from(args)
     body = make_hardware_body(description, hardware)
     bus = body.bus
     status = EXIT_OK

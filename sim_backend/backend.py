@@ -27,7 +27,7 @@ from robot_runtime.safety import SafetyLimits, SafetyStage
 from sim_backend.devices import SimForceTorqueSensor, SimServoBus
 from sim_backend.mjcf import build_model
 from sim_backend.model import ModelIndex
-from sim_backend.operator import OperatorProfile
+from sim_backend.operator import ForceSource, OperatorProfile
 from sim_backend.support import box_sole_corners, convex_hull, signed_distance
 from sim_backend.world import SimWorld
 
@@ -73,7 +73,7 @@ class SimPlant:
         self,
         world: SimWorld,
         index: ModelIndex,
-        operator: OperatorProfile,
+        operator: ForceSource,
         control_dt_s: float,
         stepper: Callable[[int], None] | None = None,
         hooks: Sequence[Callable[[float], None]] = (),
@@ -179,7 +179,12 @@ class SimPlant:
 
 @dataclass(slots=True)
 class SimRobot:
-    """Everything the loop needs from the sim backend."""
+    """Everything the loop needs from the sim backend.
+
+    Attributes:
+        start_hip: where :func:`make_sim` put the hip axis's middle, ``(x, z)`` (m, world).
+        start_q: the joint angles it started at (rad, description order).
+    """
 
     body: Body
     plant: SimPlant
@@ -187,6 +192,23 @@ class SimRobot:
     world: SimWorld
     bus: SimServoBus
     sensor: SimForceTorqueSensor
+    start_hip: tuple[float, float] = (0.0, 0.0)
+    start_q: FloatArray | None = None
+
+    def reset(self) -> None:
+        """Put the robot back where :func:`make_sim` placed it, at rest, at simulated time 0,
+        no push applied: the physics state of a freshly built robot.  The devices are not
+        touched: the caller closes them before and configures them after (torque off until
+        an enable), as at start.
+
+        Raises:
+            ValueError: the robot was not built by :func:`make_sim` (no start pose).
+        """
+        if self.start_q is None:
+            raise ValueError("sim robot: no start pose to reset to")
+        self.world.reset()  # time 0, velocities, applied forces and warm starts cleared
+        place(self.world, self.plant.index, self.start_hip[0], self.start_hip[1], self.start_q)
+        self.plant.push[:] = 0.0
 
 
 def place(world: SimWorld, index: ModelIndex, hip_x: float, hip_z: float, q: FloatArray) -> None:
@@ -234,4 +256,6 @@ def make_sim(
     body = Body(bus, sensor, safety)
     mount = SensorMount.for_description(description)
     plant = SimPlant(world, index, operator, control_dt_s)
-    return SimRobot(body, plant, mount, world, bus, sensor)
+    return SimRobot(
+        body, plant, mount, world, bus, sensor, (float(hip_x), float(hip_z)), np.array(q0)
+    )

@@ -8,6 +8,24 @@ steps the physics (through the servo emulator, which runs the servos' own loops)
 operator's push and the scheduled faults (:mod:`sim_backend.faults`).  :meth:`EmulatedRobot.ports`
 is what ``robot-runtime emulate`` prints for the drivers to connect to.
 
+The control start.  The operator's push and every ``--fault ...@T`` count from the moment a run
+takes control, not from the emulator's start: the emulator knows only the bytes on its bus, so
+that moment is when the last servo (or actuator) still on the bus gets torque on (Torque Enable
+writes on a Dynamixel chain, "enter motor mode" frames on MIT CAN), checked at every control
+period of the physics.  In ``robot-runtime run`` that is the start of the soft start, which from
+the stand's pose ends within a few ticks and is followed at once by the F/T tare and control;
+the operator's push of a scenario starts later than that (``push_forward``: 0.5 s).  It works
+across processes because it is read from the bus.  Faults without ``@T`` are there from the
+emulator's start.  Only the first control start counts (a second run on the same emulator
+finds the clocks already running).
+
+The stand.  With ``EmulatedOptions.stand`` (``robot-runtime emulate``'s default) the robot is
+held in its starting pose until that control start, as a real robot waits on its stand or in
+the operator's hands before torque-on: the physics steps (time, the servos' thermal models) but
+the joints and the trunk do not move, so a run started at any time passes its soft start.  The
+stand lets go at the control start and does not come back (torque off afterwards: the robot
+sags or falls, as a real one would).
+
 This module never imports ``drivers``: the emulators have their own codecs.
 """
 
@@ -15,9 +33,10 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
 import os
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -34,7 +53,7 @@ from sim_backend.emulators.mitcan import AK80_9, ActuatorRanges, MitCanEmulator
 from sim_backend.faults import HEAT_RATE_C_PER_S, HEAT_START_C, FaultSpec
 from sim_backend.mjcf import build_model
 from sim_backend.model import ModelIndex
-from sim_backend.operator import OperatorProfile
+from sim_backend.operator import ForceSource
 from sim_backend.world import SimWorld
 
 FloatArray = NDArray[np.float64]
@@ -57,6 +76,26 @@ class EmulatedOptions:
     return_delay_time: int = 250
     max_tilt_deg: float = 45.0
     servo_transport: str = "pty"
+    #: Hold the robot in its starting pose until a run takes control (see the module
+    #: docstring): a real robot on its stand.
+    stand: bool = False
+
+
+class OperatorFromControl:
+    """The operator's force profile with its clock started at the control start: no force
+    before it, ``profile.force_at(t - start_s)`` after (``t``, ``start_s``: s of the plant's
+    time)."""
+
+    def __init__(self, profile: ForceSource) -> None:
+        self.profile = profile
+        #: Plant time (s) of the control start; NaN: not yet.
+        self.start_s = math.nan
+
+    def force_at(self, t: float) -> tuple[float, float, float]:
+        """The force (N, world frame) on the bar at plant time ``t`` (s)."""
+        if not t >= self.start_s:  # also NaN: no run in control yet
+            return (0.0, 0.0, 0.0)
+        return self.profile.force_at(t - self.start_s)
 
 
 @dataclass(slots=True)
@@ -87,9 +126,15 @@ class EmulatedRobot:
     servo_emulator: DynamixelEmulator | MitCanEmulator
     ft_emulator: Ft300Emulator | DynPickEmulator
     can_channel: str = ""
+    #: Plant time (s since the emulator's start) at which a run took control (the last
+    #: servo on the bus got torque on); NaN: not yet.  See the module docstring.
+    control_started_s: float = math.nan
     _pending: list[_Pending] = field(default_factory=list)
     _heating: list[_Heat] = field(default_factory=list)
     _slcan: Any = None
+    _operator: OperatorFromControl | None = None
+    _at_control: tuple[FaultSpec, ...] = ()
+    _stand_qpos: FloatArray | None = None
 
     def ports(self) -> dict[str, Any]:
         """Where the drivers connect: the JSON line ``robot-runtime emulate`` prints."""
@@ -143,9 +188,32 @@ class EmulatedRobot:
         with self.servo_emulator.lock, self.ft_emulator.lock:
             yield
 
+    @property
+    def on_stand(self) -> bool:
+        """Whether the robot is still held in its starting pose (see the module docstring)."""
+        return self._stand_qpos is not None
+
     def _step(self, n: int) -> None:
-        with self.ft_emulator.lock:
+        with self.ft_emulator.lock, self.servo_emulator.lock:
             self.servo_emulator.step(n)
+            stand = self._stand_qpos
+            if stand is not None:
+                # held: the physics stepped (time, heat), the pose goes back to the stand's
+                d = self.world.data
+                d.qpos[:] = stand
+                d.qvel[:] = 0.0
+                self.world.forward()
+
+    def _watch_control(self, t: float) -> None:
+        """A plant hook: the first time every servo on the bus has torque on, start the
+        clocks of the operator and of the ``@T`` faults at ``t`` and let go of the stand."""
+        if not math.isnan(self.control_started_s) or not self.servo_emulator.all_torque_on():
+            return
+        self.control_started_s = t
+        self._stand_qpos = None  # read by _step, in this (the stepping) thread
+        if self._operator is not None:
+            self._operator.start_s = t
+        _schedule_faults(self, self._at_control, offset_s=t)
 
     def inject(self, fault: FaultSpec) -> None:
         """Schedule ``fault`` with its time counted from now (the plant's present simulated
@@ -181,14 +249,16 @@ class EmulatedRobot:
 def start_emulated(
     description: RobotDescription,
     hardware: HardwareConfig,
-    operator: OperatorProfile,
+    operator: ForceSource,
     control_dt_s: float,
     hip_xz: tuple[float, float],
     q0: FloatArray,
     options: EmulatedOptions | None = None,
 ) -> EmulatedRobot:
     """Build the world in pose ``q0`` (rad, description order; hip axis middle at ``hip_xz``),
-    start the emulators of ``hardware``, and schedule ``options.faults``.
+    start the emulators of ``hardware``, and schedule ``options.faults``.  The ``operator``'s
+    time and the faults' ``@T`` count from the control start (see the module docstring);
+    ``control_dt_s`` is the period (s) the plant is advanced by.
 
     Raises:
         ValueError: an emulator refused its settings (the message says which).
@@ -263,10 +333,19 @@ def start_emulated(
         ft,
         channel,
     )
+    robot._operator = OperatorFromControl(operator)
     robot.plant = SimPlant(
-        world, index, operator, control_dt_s, stepper=robot._step, hooks=[robot._run_faults]
+        world,
+        index,
+        robot._operator,
+        control_dt_s,
+        stepper=robot._step,
+        hooks=[robot._watch_control, robot._run_faults],
     )
-    _schedule_faults(robot, opts.faults)
+    if opts.stand:
+        robot._stand_qpos = world.data.qpos.copy()
+    robot._at_control = tuple(f for f in opts.faults if f.timed)
+    _schedule_faults(robot, tuple(f for f in opts.faults if not f.timed))
     servo.start()
     ft.start()
     return robot
@@ -277,6 +356,8 @@ def _schedule_faults(
 ) -> None:
     servo = robot.servo_emulator
     ids = {j.name: j.servo_id for j in robot.description.joints}
+    # the Dynamixel emulator's own schedule runs on the world's clock, not the plant's
+    world_t0 = robot.plant.time_s - robot.plant.elapsed_s
     for spec in faults:
         f = replace(spec, at_s=spec.at_s + offset_s)
         if f.kind == "heat":
@@ -285,7 +366,7 @@ def _schedule_faults(
         elif f.kind in ("overheat", "overload"):
             assert f.joint is not None
             if isinstance(servo, DynamixelEmulator):
-                servo.schedule_fault(f.joint, f.kind, f.at_s)
+                servo.schedule_fault(f.joint, f.kind, world_t0 + f.at_s)
             else:
                 joint = f.joint
                 hit = servo.inject_overheat if f.kind == "overheat" else servo.inject_overload
@@ -326,13 +407,23 @@ def _schedule_faults(
             robot._pending.append(_Pending(f.at_s, stop))
 
 
-def wait_forever(stop: threading.Event, robot: EmulatedRobot, period_s: float) -> None:
-    """Step the emulated robot in real time until ``stop`` is set (``robot-runtime emulate``)."""
+def wait_forever(
+    stop: threading.Event,
+    robot: EmulatedRobot,
+    period_s: float,
+    on_control: Callable[[float], None] | None = None,
+) -> None:
+    """Step the emulated robot in real time, one ``period_s`` (s) at a time, until ``stop``
+    is set (``robot-runtime emulate``); ``on_control`` is called once, with
+    :attr:`EmulatedRobot.control_started_s`, when a run takes control."""
     import time
 
     next_t = time.perf_counter()
     while not stop.is_set():
         robot.plant.advance(period_s)
+        if on_control is not None and not math.isnan(robot.control_started_s):
+            on_control(robot.control_started_s)
+            on_control = None
         next_t += period_s
         delay = next_t - time.perf_counter()
         if delay > 0:

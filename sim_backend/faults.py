@@ -1,6 +1,6 @@
 """Fault specifications for the emulated robot: ``robot-runtime emulate --fault SPEC``.
 
-Grammar (one fault per ``--fault``; times in seconds of simulated time from the start)::
+Grammar (one fault per ``--fault``)::
 
     SPEC    := KIND [":" TARGET] ["@" TIME]
     KIND    := "heat" | "overheat" | "overload" | "drop" | "late" | "missing" | "crc"
@@ -18,6 +18,13 @@ latches at 5 s), ``overload:J7@3``, ``drop:J7@3``
 late from 1 s), ``missing:J9`` (J9 never answers), ``crc:1%`` (1 % of replies have a corrupted
 CRC), ``ft_stop@8`` (the F/T sensor stops streaming at 8 s), ``bus_gone@10`` (the servo bus
 disappears at 10 s).
+
+When the clock starts: a ``@TIME`` counts (in seconds of simulated time) from the moment a run
+takes control, which the emulated robot sees on its bus as the last servo (or actuator) on it
+getting torque on: in ``robot-runtime run`` the start of the soft start, which from the stand's
+pose ends within a few control ticks, followed at once by the F/T tare
+(:class:`sim_backend.emulated.EmulatedRobot`).  A fault without ``@TIME`` is there from the
+emulator's start (``crc:1%`` garbles the scan too, ``missing:J9`` fails it).
 """
 
 from __future__ import annotations
@@ -39,12 +46,15 @@ _SPEC = re.compile(r"^(?P<kind>[a-z_]+)(?::(?P<target>[^@]+))?(?:@(?P<time>[^@]+
 @dataclass(frozen=True, slots=True)
 class FaultSpec:
     """One injected fault: its kind, the joint it hits (or ``None``), the corruption rate
-    (0..1, ``crc`` only) and the simulated time it starts (s)."""
+    (0..1, ``crc`` only), the simulated time it starts (s) and whether that time was given
+    (``timed``: ``@TIME`` counts from the control start; else the fault is there from the
+    emulator's start, ``at_s`` 0)."""
 
     kind: str
     joint: str | None = None
     rate: float = 0.0
     at_s: float = 0.0
+    timed: bool = False
 
 
 def parse_fault(spec: str, joints: tuple[str, ...]) -> FaultSpec:
@@ -79,7 +89,7 @@ def parse_fault(spec: str, joints: tuple[str, ...]) -> FaultSpec:
             raise bad(f"{kind} needs a joint, e.g. {kind}:J3@5")
         if target not in joints:
             raise bad(f"unknown joint {target!r}; the robot has {', '.join(joints)}")
-        return FaultSpec(kind, joint=target, at_s=at)
+        return FaultSpec(kind, joint=target, at_s=at, timed=time_text is not None)
     if kind == "crc":
         if target is None or not target.endswith("%"):
             raise bad("crc needs a rate in percent, e.g. crc:1%")
@@ -89,7 +99,7 @@ def parse_fault(spec: str, joints: tuple[str, ...]) -> FaultSpec:
             raise bad(f"not a percentage: {target!r}") from None
         if not 0.0 < rate <= 1.0:
             raise bad(f"the rate must be in (0, 100] %, got {target!r}")
-        return FaultSpec(kind, rate=rate, at_s=at)
+        return FaultSpec(kind, rate=rate, at_s=at, timed=time_text is not None)
     if target is not None:
         raise bad(f"{kind} takes no target, only a time: {kind}@8")
-    return FaultSpec(kind, at_s=at)
+    return FaultSpec(kind, at_s=at, timed=time_text is not None)

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_right
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -85,6 +86,15 @@ def _smooth(u: float) -> float:
 def _pulse(t: float, start: float, end: float, ramp: float) -> float:
     """1 inside [start + ramp, end - ramp], smooth ramps to 0 at ``start`` and ``end``."""
     return _smooth((t - start) / ramp) * (1.0 - _smooth((t - (end - ramp)) / ramp))
+
+
+class ForceSource(Protocol):
+    """Anything that says the operator's force on the bar (N, world frame) at a time (s):
+    an :class:`OperatorProfile`, or one whose clock starts later."""
+
+    def force_at(self, t: float) -> tuple[float, float, float]:
+        """The force (N, world frame) on the bar centre at time ``t`` (s)."""
+        ...
 
 
 @dataclass(frozen=True, slots=True)

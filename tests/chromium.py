@@ -342,10 +342,11 @@ class Page:
         )
         return result.get("result", {}).get("value")
 
-    def screenshot(self) -> bytes:
-        """A PNG of the viewport."""
+    def screenshot(self, timeout: float = 60.0) -> bytes:
+        """A PNG of the viewport; ``timeout`` (s): the page may not draw a frame that long (a
+        software-rendered WebGL page busy on its main thread)."""
         data = self.browser.call(
-            "Page.captureScreenshot", {"format": "png"}, session=self.session, timeout=60.0
+            "Page.captureScreenshot", {"format": "png"}, session=self.session, timeout=timeout
         )["data"]
         return base64.b64decode(data)
 
@@ -356,6 +357,7 @@ class Page:
         timeout: float,
         interval: float = 2.0,
         settle: float = 0.0,
+        shot_timeout: float = 60.0,
     ) -> tuple[bool, NDArray[np.uint8], float]:
         """Screenshot every ``interval`` s until ``check(rgb)`` holds, no longer than ``timeout``.
 
@@ -365,7 +367,7 @@ class Page:
         if settle > 0:
             time.sleep(settle)
         while True:
-            rgb = decode_png(self.screenshot())
+            rgb = decode_png(self.screenshot(shot_timeout))
             waited = time.monotonic() - t0
             if check(rgb):
                 return True, rgb, waited
@@ -381,3 +383,31 @@ def decode_png(png: bytes) -> NDArray[np.uint8]:
 
 def save_png(rgb: NDArray[np.uint8], path: Path) -> None:
     Image.fromarray(rgb).save(path)
+
+
+# -- reading text off a screenshot ------------------------------------------------------------
+
+
+def find_tesseract() -> str | None:
+    """The Tesseract OCR executable (Debian's ``tesseract-ocr``): ``$TESSERACT`` or on PATH."""
+    env = os.environ.get("TESSERACT")
+    if env:
+        return env if Path(env).exists() else shutil.which(env)
+    return shutil.which("tesseract")
+
+
+def read_text(rgb: NDArray[np.uint8], executable: str, *, scale: int = 4) -> str:
+    """The text of one line of UI in ``rgb`` (a crop of a screenshot), by Tesseract: the crop
+    is made grey and enlarged ``scale`` times first (the viewer's text is 11-13 px high)."""
+    with Image.fromarray(rgb).convert("L") as grey:
+        big = grey.resize((grey.width * scale, grey.height * scale), Image.Resampling.LANCZOS)
+        buf = io.BytesIO()
+        big.save(buf, format="PNG")
+    done = subprocess.run(
+        [executable, "stdin", "stdout", "--psm", "7"],
+        input=buf.getvalue(),
+        capture_output=True,
+        timeout=60,
+        check=False,
+    )
+    return done.stdout.decode(errors="replace").strip()

@@ -12,6 +12,8 @@ from types import ModuleType
 
 def _bench() -> ModuleType:
     path = Path(__file__).resolve().parents[1] / "bench" / "link.py"
+    if str(path.parent) not in sys.path:  # its helper: bench/benchtable.py, by its plain name
+        sys.path.insert(0, str(path.parent))
     spec = importlib.util.spec_from_file_location("bench_link", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)

@@ -363,10 +363,11 @@ def test_a_hung_body_is_reported_after_the_state_timeout(
     assert fake.stopped_s is not None and reports
     assert "no valid STATE" in reports[0][1]
     latency = reports[0][0] - fake.stopped_s
-    # within the 0.15 s state timeout plus a loaded machine, never before the hang (a stall of
-    # the machine just before it may make the report come sooner than 0.15 s after it)
-    assert 0.0 <= latency < 0.4, latency
-    assert "(limit 150 ms)" in reports[0][1]
+    # within the default state timeout plus a loaded machine, never before the hang (a stall of
+    # the machine just before it may make the report come sooner than the timeout after it)
+    limit_s = BrainSettings().state_timeout_s
+    assert 0.0 <= latency < limit_s + 0.25, latency
+    assert f"(limit {limit_s * 1e3:.0f} ms)" in reports[0][1]
     assert last_cmd <= fake.stopped_s + 0.02
 
 

@@ -27,6 +27,7 @@ from robot_runtime.dashboard.logger import (  # noqa: E402
     default_blueprint,
 )
 from robot_runtime.description import load_description  # noqa: E402
+from robot_runtime.errors import ConfigError as ConfigErrorT  # noqa: E402
 from robot_runtime.loop import trace_columns  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,6 +165,142 @@ def test_logger_logs_every_row_decimates_visuals_one_entity_per_vector(tmp_path:
     assert not any(e.startswith("/series/servo/temp/") for e in counts)
     # a step decision each second: text log rows
     assert logger.steps == 5 and counts["/" + STEP_EVENTS] == 5
+
+
+def _log_synthetic(path: Path, n: int, dt: float, **kwargs: Any) -> TelemetryLogger:
+    """``n`` synthetic rows through a logger into ``path`` with the dashboard's blueprint for
+    a live viewer (sagittal layout, a 20 s window), then flushed."""
+    from robot_runtime.dashboard.logger import sagittal_layout
+
+    rec = rr.RecordingStream("test_dashboard")
+    layout = sagittal_layout(scene.SceneGeometry(DESC).sagittal_bounds())
+    rec.set_sinks(rr.FileSink(str(path)), default_blueprint=default_blueprint(layout, 20.0))
+    logger = TelemetryLogger(COLUMNS, DESC, rec, **kwargs)
+    logger.log_rows(_synthetic_rows(n, dt))
+    rec.flush()
+    rec.disconnect()
+    return logger
+
+
+def _blueprint_values(path: Path) -> dict[str, list[Any]]:
+    """Every component of the recording's blueprint store, by column name."""
+    reader = RrdReader(path)
+    out: dict[str, list[Any]] = defaultdict(list)
+    for entry in reader.blueprints():
+        for ch in reader.stream(store=entry).collect().stream():
+            rb = ch.to_record_batch()
+            for name in rb.schema.names:
+                if ":" in name:
+                    out[name].extend(rb.column(name).to_pylist())
+    return dict(out)
+
+
+def _sagittal_drawing(path: Path) -> tuple[dict[str, np.ndarray], set[str]]:
+    """The 2D positions drawn under ``/sagittal`` (m, image frame), by entity, and the
+    entities whose per-frame (not static) data carry labels."""
+    store = RrdReader(path).stream().collect()
+    pts: dict[str, list[np.ndarray]] = defaultdict(list)
+    labelled: set[str] = set()
+    for ch in store.stream():
+        if not ch.entity_path.startswith("/sagittal"):
+            continue
+        rb = ch.to_record_batch()
+        for name in rb.schema.names:
+            if name.endswith(":labels") and not ch.is_static:
+                if any(rb.column(name).to_pylist()):
+                    labelled.add(ch.entity_path)
+            elif name.endswith((":strips", ":positions", ":origins")):
+                values = rb.column(name).to_pylist()
+                pts[ch.entity_path].append(np.array(list(_pairs(values)), dtype=float))
+    return {k: np.concatenate(v).reshape(-1, 2) for k, v in pts.items()}, labelled
+
+
+def _pairs(cell: Any) -> Any:
+    """The (x, y) pairs in nested lists (a cell of strips, of points)."""
+    if isinstance(cell, list) and len(cell) == 2 and all(isinstance(v, float) for v in cell):
+        yield cell
+    elif isinstance(cell, list):
+        for item in cell:
+            yield from _pairs(item)
+
+
+# The sagittal view at the web viewer's default window (tests/test_dashboard_web.py: 1600 x
+# 1000, side panels collapsed): the left column (2 of 5.5 shares), the 2nd of its rows
+# (shares 3 : 2 : 1), less its title bar (px).
+SAGITTAL_VIEW_PX = (1600 * 2.0 / 5.5, (1000 - 36 - 29) * 2.0 / 6.0 - 30)
+LABEL_PX = 18  # the height of a label with its background, rerun 0.41 web viewer
+
+
+def test_sagittal_view_fits_the_robot_and_its_labels_do_not_overlap(tmp_path: Path) -> None:
+    """The sagittal view's default zoom (its blueprint bounds; without them the viewer fits
+    everything drawn) shows the robot large, and its only labels are a static legend whose
+    rows are further apart on screen than a label is high."""
+    path = tmp_path / "sagittal.rrd"
+    logger = _log_synthetic(path, 200, 0.01, visual_hz=10.0)
+    drawn, labelled = _sagittal_drawing(path)
+    bp = _blueprint_values(path)
+    every = np.concatenate(list(drawn.values()))
+    if bp.get("VisualBounds2D:range"):
+        ((bounds,),) = bp["VisualBounds2D:range"]
+        (x0, x1), (y0, y1) = bounds["x_range"], bounds["y_range"]
+        assert np.all((every[:, 0] >= x0) & (every[:, 0] <= x1)), "drawn outside the bounds"
+        assert np.all((every[:, 1] >= y0) & (every[:, 1] <= y1)), "drawn outside the bounds"
+    else:
+        (x0, y0), (x1, y1) = every.min(axis=0), every.max(axis=0)
+    robot = drawn["/sagittal/robot"]
+    height = robot[:, 1].max() - robot[:, 1].min()
+    # the view keeps its aspect: metres per pixel is the larger of the two ratios
+    m_per_px = max((x1 - x0) / SAGITTAL_VIEW_PX[0], (y1 - y0) / SAGITTAL_VIEW_PX[1])
+    assert height / m_per_px > 0.6 * SAGITTAL_VIEW_PX[1], (height, m_per_px)
+    assert not labelled, f"per-frame labels pile up on each other: {sorted(labelled)}"
+    legend = drawn["/sagittal/legend"]
+    gaps = np.diff(np.sort(legend[:, 1]))
+    assert len(legend) >= 8 and gaps.min() / m_per_px > LABEL_PX, gaps.min() / m_per_px
+    assert logger.layout.legend_step == pytest.approx(gaps.min())
+
+
+def test_time_axes_are_seconds_of_the_run(tmp_path: Path) -> None:
+    """The blueprint selects the ``t`` timeline (a duration in seconds of body time) and the
+    live plots show a window of it; the ``t`` of the data is the rows' body time."""
+    path = tmp_path / "time.rrd"
+    _log_synthetic(path, 300, 0.01)
+    bp = _blueprint_values(path)
+    assert bp["TimePanelBlueprint:timeline"] == [["t"]]
+    windows = [r for cell in bp["VisibleTimeRanges:ranges"] for r in cell]
+    assert len(windows) == 12 and all(r["timeline"] == "t" for r in windows)
+    assert {r["range"]["start"] for r in windows} == {-20_000_000_000}  # ns: 20 s
+    store = RrdReader(path).stream().collect()
+    for ch in store.stream():
+        if ch.entity_path == "/series/w_norm" and not ch.is_static:
+            col = ch.to_record_batch().column("t")
+            assert str(col.type).startswith("duration"), col.type
+            assert col.cast("int64").to_pylist()[-1] == pytest.approx(2.99e9, rel=1e-6)
+            break
+    else:
+        raise AssertionError("no /series/w_norm data")
+
+
+def test_live_rates_decimate_plots_and_visuals_and_keep_every_step(tmp_path: Path) -> None:
+    from robot_runtime.dashboard import LIVE_PLOT_HZ, LIVE_VISUAL_HZ
+    from robot_runtime.dashboard.app import DashboardOptions
+
+    path = tmp_path / "live.rrd"
+    n, dt = 600, 0.01  # 6 s
+    logger = _log_synthetic(path, n, dt, visual_hz=LIVE_VISUAL_HZ, plot_hz=LIVE_PLOT_HZ)
+    counts, _, _ = _rows_by_entity(path)
+    assert abs(counts["/series/w_norm"] - n * dt * LIVE_PLOT_HZ) <= 2
+    assert logger.plot_rows == counts["/series/w_norm"] and logger.rows == n
+    assert abs(counts["/" + SKELETON] - n * dt * LIVE_VISUAL_HZ) <= 2
+    # three entities per view and frame (lines, points, arrow), no more
+    frame = {e for e in counts if e.startswith(("/world", "/sagittal"))}
+    assert len(frame) == 6, sorted(frame)
+    assert logger.steps == 5 and counts["/" + STEP_EVENTS] == 5  # events are never decimated
+    # the modes' defaults: a recording gets every plot row, a live viewer the decimated rates
+    assert DashboardOptions(mode="save", save_path=path).rates_hz() == (30.0, 0.0)
+    assert DashboardOptions(mode="web").rates_hz() == (LIVE_VISUAL_HZ, LIVE_PLOT_HZ)
+    assert DashboardOptions(mode="web", plot_hz=0.0).rates_hz()[1] == 0.0
+    with pytest.raises(ConfigErrorT):
+        DashboardOptions(mode="web", plot_hz=-1.0)
 
 
 # ------------------------------------------------------------- a real sim run, via attach

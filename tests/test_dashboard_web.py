@@ -16,8 +16,20 @@ of the controller's time-series views (crop right of the legend, below the title
 time axis) there must be enough to be a drawn line. An empty viewer with the same blueprint
 (unit test below) shows none. Screenshots are kept in pytest's tmp_path for a look on failure.
 
-Needs Chromium: skipped when absent, except under CI (env ``CI``), where it fails and names
-``.ci/run``, which installs Debian's ``chromium``.
+Then, on screenshots read with Tesseract OCR (``tests/chromium.py``: ``read_text``):
+
+- the sagittal view is legible: the legs (the logger's leg colours, left of the legend) span a
+  good part of the view's height, not a dot;
+- the time axes are in seconds of the run (``+10s``), not tick numbers (``#100``);
+- the viewer's own latency readout can be read: rerun's top bar shows ``<x> s latency`` right
+  of its "Software rasterizer" warning when, and only when, the end-to-end latency of live data
+  is above 1 s (its ``warn_e2e_latency``); the test checks that OCR finds the warning (so a
+  reading of "no latency" means one), and prints what it reads. The bound on the latency itself
+  is a speed target, measured against a bare viewer on the same machine by
+  ``bench/dashboard_latency.py`` (which imports the readers below), not asserted here.
+
+Needs Chromium and Tesseract: skipped when absent, except under CI (env ``CI``), where it fails
+and names ``.ci/run``, which installs Debian's ``chromium`` and ``tesseract-ocr``.
 """
 
 from __future__ import annotations
@@ -25,8 +37,10 @@ from __future__ import annotations
 import contextlib
 import itertools
 import json
+import math
 import os
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -40,7 +54,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from tests.chromium import Browser, find_chromium, save_png
+from tests.chromium import Browser, decode_png, find_chromium, find_tesseract, read_text, save_png
 
 ROOT = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT = 1600, 1000
@@ -65,9 +79,18 @@ RIGHT_SERIES = ("servo temperature", "servo load", "loop timing", "overruns", "l
 # link health only in split runs).
 MUST_PLOT = ("tip x", "w / w_max", "stability margin", "U parts", "bar force", "loop timing")
 
-# The colours logger.TelemetryLogger gives the left and the right sole.
+# The colours logger.TelemetryLogger gives the left and the right sole, and legs.
 LEFT_SOLE_RGB = (80, 160, 255)
 RIGHT_SOLE_RGB = (255, 160, 80)
+LEFT_LEG_RGB = (40, 110, 230)
+RIGHT_LEG_RGB = (230, 110, 30)
+# The sagittal view's legend is in the right part of the view (logger.sagittal_layout).
+SAGITTAL_ROBOT_FRACTION = 0.6
+MIN_SAGITTAL_HEIGHT = 0.3  # the legs' drawn height over the view's: the robot, not a dot
+# The top bar left of the navigation arrows: rerun's menu, its warnings, the latency readout.
+TOP_BAR_TEXT = (0, 0, 530, TOP_PX)
+# (OCR reads "s" as "5" at times)
+LATENCY_RE = re.compile(r"(\d+(?:[.,]\d+)?)\s*(ms|s|5|min)\s*latency", re.IGNORECASE)
 
 SATURATION_MIN = 80  # max - min channel of a "coloured" pixel
 COLOUR_TOLERANCE = 40  # per channel, around a logged colour
@@ -76,9 +99,13 @@ MIN_SOLE_PIXELS = 40
 MIN_LINE_PIXELS = 120  # a line across the crop is a few hundred
 
 SETTLE_S = 12.0  # before the first screenshot: the wasm viewer loads, data arrives
-RENDER_TIMEOUT_S = 60.0
+RENDER_TIMEOUT_S = 90.0
 SERVE_TIMEOUT_S = 30.0
-RUN_S = 90.0
+# The first frames with data can keep a software-rendered viewer's main thread busy for over a
+# minute on a loaded 2-core machine (measured 70 s): a screenshot waits for a frame that long.
+SHOT_TIMEOUT_S = 150.0
+TOP_BAR_TRIES = 3  # screenshots whose top bar OCR may read before the test gives up
+RUN_S = SETTLE_S + RENDER_TIMEOUT_S + (1 + TOP_BAR_TRIES) * SHOT_TIMEOUT_S
 
 
 @dataclass(frozen=True)
@@ -142,6 +169,57 @@ def measure(rgb: NDArray[np.uint8]) -> dict[str, int]:
     return counts
 
 
+def sagittal_box(width: int = WIDTH, height: int = HEIGHT) -> Box:
+    """The sagittal view's drawing, left of its legend (default_blueprint(): the left column's
+    second row)."""
+    (lx0, lx1), _, _ = _splits(0, width, COLUMN_SHARES)
+    _, (y0, y1), _ = _splits(TOP_PX, height - BOTTOM_PX, LEFT_ROW_SHARES)
+    x1 = lx0 + round((lx1 - lx0) * SAGITTAL_ROBOT_FRACTION)
+    return Box("sagittal", lx0 + 4, y0 + VIEW_TITLE_PX, x1, y1 - 4)
+
+
+def sagittal_height(rgb: NDArray[np.uint8]) -> float:
+    """The drawn height of the legs in the sagittal view over the view's height (0: none)."""
+    b = sagittal_box(rgb.shape[1], rgb.shape[0])
+    view = b.crop(rgb).astype(np.int16)
+    legs = np.zeros(view.shape[:2], dtype=bool)
+    for colour in (LEFT_LEG_RGB, RIGHT_LEG_RGB):
+        d = np.abs(view - np.array(colour, dtype=np.int16)).max(axis=-1)
+        legs |= d <= COLOUR_TOLERANCE
+    rows = np.flatnonzero(legs.sum(axis=1) > 0)
+    return 0.0 if len(rows) == 0 else float(rows[-1] - rows[0] + 1) / view.shape[0]
+
+
+def time_axis_text(rgb: NDArray[np.uint8], tesseract: str, plot: str = "tip x") -> str:
+    """The time axis labels under a time series view, as OCR reads them."""
+    boxes = layout(rgb.shape[1], rgb.shape[0])
+    b = boxes[plot]
+    mx0, mx1 = _splits(0, rgb.shape[1], COLUMN_SHARES)[1]
+    return read_text(rgb[b.y1 : b.y1 + TIME_AXIS_PX, mx0:mx1], tesseract)
+
+
+def in_seconds(axis: str) -> bool:
+    """Whether OCR'd time axis labels are rerun's durations (``+10s``), not ticks (``#100``)."""
+    seconds = re.findall(r"\+\s?[\dOo]+(?:\.\d+)?\s?s", axis)
+    ticks = re.findall(r"#\s?\d{3,}", axis)
+    return bool(seconds) and not ticks
+
+
+def reads_top_bar(text: str) -> bool:
+    """Whether OCR'd top bar text is the viewer's top bar: its "Software rasterizer" warning
+    (shown under software WebGL) was read, so a missing latency readout means none is shown."""
+    return "raster" in text.lower()
+
+
+def latency_s(text: str) -> float | None:
+    """The latency the top bar's text shows (s), or None when it shows none."""
+    m = LATENCY_RE.search(text)
+    if m is None:
+        return math.inf if "latency" in text.lower() else None
+    value = float(m.group(1).replace(",", "."))
+    return value * {"ms": 1e-3, "s": 1.0, "5": 1.0, "min": 60.0}[m.group(2).lower()]
+
+
 def failures(counts: dict[str, int]) -> list[str]:
     """What the screenshot lacks (empty: the 3D view and the plots show data)."""
     out = []
@@ -159,7 +237,7 @@ def failures(counts: dict[str, int]) -> list[str]:
 # --------------------------------------------------------------------------- the run
 
 
-class _Lines:
+class Lines:
     """Reads a process's stdout and stderr lines on threads; finds the "serving" JSON line."""
 
     def __init__(self, proc: subprocess.Popen[str]) -> None:
@@ -185,7 +263,7 @@ class _Lines:
         return "\n".join(self.lines[-n:])
 
 
-def _wait_serving(proc: subprocess.Popen[str], lines: _Lines) -> dict[str, Any]:
+def wait_serving(proc: subprocess.Popen[str], lines: Lines) -> dict[str, Any]:
     """The dashboard's "serving" line; fails if the run ends or SERVE_TIMEOUT_S passes first."""
     deadline = time.monotonic() + SERVE_TIMEOUT_S
     while time.monotonic() < deadline:
@@ -202,7 +280,7 @@ def _wait_serving(proc: subprocess.Popen[str], lines: _Lines) -> dict[str, Any]:
     pytest.fail(f"no serving line in {SERVE_TIMEOUT_S:.0f} s:\n{lines.tail()}")
 
 
-def _stop(proc: subprocess.Popen[str]) -> None:
+def stop(proc: subprocess.Popen[str]) -> None:
     """End the sim and everything it spawned (its own process group)."""
     if proc.poll() is None:
         try:
@@ -213,6 +291,19 @@ def _stop(proc: subprocess.Popen[str]) -> None:
     with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=10.0)
+
+
+def _tesseract_or_skip() -> str:
+    exe = find_tesseract()
+    if exe is not None:
+        return exe
+    msg = (
+        "tesseract not found ($TESSERACT, tesseract): the web dashboard test reads the "
+        "viewer's latency and time axes with it; .ci/run installs Debian's tesseract-ocr"
+    )
+    if os.environ.get("CI"):
+        pytest.fail(msg + " (CI is set: this test must run, see .ci/run)")
+    pytest.skip(msg)
 
 
 def _chromium_or_skip() -> str:
@@ -231,6 +322,7 @@ def _chromium_or_skip() -> str:
 @pytest.mark.slow
 def test_web_dashboard_shows_the_robot_and_the_plots(tmp_path: Path) -> None:
     exe = _chromium_or_skip()
+    tesseract = _tesseract_or_skip()
     cmd = [
         sys.executable,
         "-m",
@@ -260,8 +352,8 @@ def test_web_dashboard_shows_the_robot_and_the_plots(tmp_path: Path) -> None:
         start_new_session=True,
     )
     try:
-        lines = _Lines(proc)
-        serving = _wait_serving(proc, lines)
+        lines = Lines(proc)
+        serving = wait_serving(proc, lines)
         url = str(serving["web_url"])
         assert url.startswith(("http://127.0.0.1:", "http://localhost:")), serving
         with Browser(exe, width=WIDTH, height=HEIGHT) as browser:
@@ -274,8 +366,19 @@ def test_web_dashboard_shows_the_robot_and_the_plots(tmp_path: Path) -> None:
                 return not failures(measure(rgb))
 
             ok, last, waited = page.wait_for(
-                check, timeout=RENDER_TIMEOUT_S, interval=2.0, settle=SETTLE_S
+                check,
+                timeout=RENDER_TIMEOUT_S,
+                interval=2.0,
+                settle=SETTLE_S,
+                shot_timeout=SHOT_TIMEOUT_S,
             )
+            # the top bar of the shot that showed data, else of a fresh shot or two (OCR of
+            # a UI line misses now and then)
+            texts = [read_text(TopBar.crop(last), tesseract)] if ok else []
+            while ok and len(texts) < TOP_BAR_TRIES and not reads_top_bar(texts[-1]):
+                rgb = decode_png(page.screenshot(SHOT_TIMEOUT_S))
+                save_png(rgb, tmp_path / f"top_bar{len(texts):02d}.png")
+                texts.append(read_text(TopBar.crop(rgb), tesseract))
             outside = browser.outside_requests()
             answered = [r for r in outside if r.status is not None]
         counts = measure(last)
@@ -284,13 +387,24 @@ def test_web_dashboard_shows_the_robot_and_the_plots(tmp_path: Path) -> None:
             f"{time.monotonic() - t0:.0f} s in all: {counts}"
         )
         assert ok, "the dashboard shows no data: " + "; ".join(failures(counts)) + "; " + report
+        print("top bar:", texts, "latency (s):", [latency_s(t) for t in texts])
+        assert any(reads_top_bar(t) for t in texts), (
+            f"OCR did not read the top bar (no 'Software rasterizer'): {texts}"
+        )
+        height = sagittal_height(last)
+        assert height >= MIN_SAGITTAL_HEIGHT, f"sagittal view: legs {height:.0%} of its height"
+        axis = time_axis_text(last, tesseract)
+        assert in_seconds(axis), f"time axis reads {axis!r}"
         # Nothing outside loopback answered (the viewer asks for web fonts, its analytics and
         # version checks: those requests fail, by design).
         assert not answered, [(r.url, r.status) for r in answered]
         print(report)
         print("requests outside loopback (all failed):", sorted({r.url for r in outside}))
     finally:
-        _stop(proc)
+        stop(proc)
+
+
+TopBar = Box("top bar", *TOP_BAR_TEXT)
 
 
 # --------------------------------------------------------------------------- the check itself
@@ -326,3 +440,44 @@ def test_pixel_check_rejects_an_empty_viewer_and_accepts_drawn_data() -> None:
         b = boxes[name]
         legend[b.y1 - 20 : b.y1 - 10, b.x0 - 150 : b.x0 - 140] = (200, 60, 160)
     assert len(failures(measure(legend))) == 3 + len(MUST_PLOT)
+
+
+def _text_image(text: str, width: int = 530, height: int = TOP_PX) -> NDArray[np.uint8]:
+    from PIL import Image, ImageDraw, ImageFont
+
+    im = Image.new("RGB", (width, height), (255, 255, 255))
+    ImageDraw.Draw(im).text((8, 10), text, fill=(90, 90, 90), font=ImageFont.load_default(13))
+    return np.asarray(im, dtype=np.uint8)
+
+
+def test_latency_time_axis_and_sagittal_checks_read_what_they_claim() -> None:
+    """The readers of the screenshot checks: the latency text (as OCR gives it), the sagittal
+    view's drawn height, and OCR itself on a line like the viewer's top bar."""
+    assert latency_s("rerun ~ A Software rasterizer 76.4 s latency < Q Search") == 76.4
+    assert latency_s("A Software rasterizer 850 ms latency") == pytest.approx(0.85)
+    assert latency_s("A Software rasterizer 1.2 min latency") == pytest.approx(72.0)
+    assert latency_s("rerun ~ A Software rasterizer < Q Search commands") is None
+    assert latency_s("A Software rasterizer ?? latency") == math.inf  # shown, unreadable
+    # the sagittal check: a dot fails, legs across most of the view pass
+    rgb = _canvas()
+    b = sagittal_box()
+    rgb[b.y0 + 100 : b.y0 + 106, b.x0 + 100 : b.x0 + 104] = LEFT_LEG_RGB
+    assert sagittal_height(rgb) < MIN_SAGITTAL_HEIGHT
+    rgb[b.y0 + 20 : b.y1 - 20, b.x0 + 150 : b.x0 + 153] = RIGHT_LEG_RGB
+    assert sagittal_height(rgb) > 0.7
+    exe = find_tesseract()
+    if exe is None:
+        if os.environ.get("CI"):
+            pytest.fail("tesseract not found under CI (see .ci/run)")
+        pytest.skip("tesseract not found")
+    text = read_text(_text_image("Software rasterizer    19.6 s latency"), exe)
+    assert latency_s(text) == pytest.approx(19.6), text
+    assert reads_top_bar(text), text
+    text = read_text(_text_image("Software rasterizer"), exe)
+    assert latency_s(text) is None and reads_top_bar(text), text
+    assert not reads_top_bar(read_text(_text_image("Q Search commands"), exe))
+    axis = read_text(_text_image("+0s        +5s        +10s        +15s", 580, 24), exe)
+    assert in_seconds(axis), axis
+    ticks = read_text(_text_image("#0        #100        #200", 580, 24), exe)
+    assert not in_seconds(ticks), ticks
+    assert in_seconds("#08 +10s") and in_seconds("+0Os") and not in_seconds("#0 #100 ee OS")

@@ -57,6 +57,9 @@ STEPS = (
     "control",
     "run: ok",
 )
+#: The verdict an emulated rehearsal may print instead of ``run: ok``: its emulators are Python
+#: threads on a shared machine, which may not keep 200 Hz (a real robot must).
+EMULATED_VERDICT = "⚠ run: did not keep its rate"
 BUSES = [
     pytest.param("dynamixel", marks=pytest.mark.hardware("dynamixel"), id="dynamixel"),
     pytest.param("mitcan", marks=pytest.mark.hardware("mitcan"), id="mitcan"),
@@ -156,8 +159,11 @@ def test_run_drives_the_robot_then_turns_torque_off(
     text = capsys.readouterr().out
     assert rc == EXIT_OK, text
     where = 0
+    rehearsal = hardware_target.hardware.name.startswith("emulated")
     for step in STEPS:  # every step passed, in order
         at = text.find(f"✓ {step}", where)
+        if at < 0 and step == "run: ok" and rehearsal:
+            at = text.find(EMULATED_VERDICT, where)
         assert at >= 0, f"no '✓ {step}' after the previous step:\n{text}"
         where = at
     assert "✗" not in text, text

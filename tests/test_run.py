@@ -70,8 +70,11 @@ class Emulated:
 
 
 @contextlib.contextmanager
-def emulated_robot(tmp_path: Path, hardware: str = HARDWARE) -> Iterator[Emulated]:
-    """The emulated robot in its own stepping thread, as `robot-runtime emulate` runs it."""
+def emulated_robot(
+    tmp_path: Path, hardware: str = HARDWARE, options: EmulatedOptions | None = None
+) -> Iterator[Emulated]:
+    """The emulated robot in its own stepping thread, as `robot-runtime emulate` runs it: on
+    its stand until a run takes control (``options``: those of emulate by default)."""
     description = load_description("small14")
     controller = PaperController(
         SagittalModel.from_description(description), load_params("small14")
@@ -84,7 +87,7 @@ def emulated_robot(tmp_path: Path, hardware: str = HARDWARE) -> Iterator[Emulate
         0.005,
         hip,
         q0,
-        EmulatedOptions(),
+        options or EmulatedOptions(stand=True),
     )
     ports = tmp_path / "ports.json"
     ports.write_text(json.dumps(robot.ports()) + "\n")
@@ -145,9 +148,13 @@ def test_run_brings_up_runs_and_writes_summary(
         "F/T tare",
         "soft start",
         "control",
-        "run: ok",
     ):
         assert f"✓ {step}" in text, text
+    # the verdict: ok, or (the emulators are Python threads on a shared machine) the warning
+    # of a run that did not keep its 200 Hz; either way the run did what was asked
+    summary = json.loads((out / "summary.json").read_text())
+    verdict = "✓ run: ok" if summary["rate"]["kept"] else "⚠ run: did not keep its rate"
+    assert verdict in text, text
     assert "✗" not in text
     assert "firmware v" in text
     status = [line for line in text.splitlines() if "| steps" in line]
@@ -391,6 +398,7 @@ def test_refuses_when_the_operator_does_not_confirm_the_tare(
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    monkeypatch.setattr("robot_runtime.terminal.stdin_is_terminal", lambda: True)
     monkeypatch.setattr("builtins.input", lambda prompt: "n")
     rc = run_operator(_args(emulated, tmp_path / "out", "--duration", "2"))
     text = capsys.readouterr().out

@@ -158,7 +158,8 @@ def test_a_latched_servo_ends_the_session_in_a_named_error_and_torque_off(
         assert w.lower() in r.fault.lower(), (spec, r.fault)
     events = [e for _, e, _ in r.events]
     assert "estop" in events or "torque_off" in events
-    # fault times count from the emulator's start; the loop's clock starts after the 0.1 s tare
+    # fault times count from the control start (the loop's enable); the loop's clock starts
+    # after the 0.1 s tare
     assert 1.35 <= r.trace[-1, 0] < 2.5  # stopped shortly after the fault, not before
 
 

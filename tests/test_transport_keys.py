@@ -113,7 +113,8 @@ def test_keys_of_a_robot() -> None:
     assert [k.service(s) for s in SERVICES] == [f"robots/small14/svc/{s}" for s in SERVICES]
     assert Keys.for_robot("small14", prefix="lab/r1").state == "lab/r1/state"
     assert ROLES == ("body", "brain", "dashboard")
-    assert SERVICES == ("enable", "disable", "estop", "clear_estop", "tare", "status")
+    assert SERVICES == ("enable", "disable", "estop", "clear_estop", "tare", "status", "reset")
+    assert k.info("brain") == "robots/small14/info/brain"
 
 
 def test_keys_are_frozen_and_checked() -> None:

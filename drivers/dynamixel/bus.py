@@ -53,7 +53,7 @@ from calib.model import (
     joint_to_servo,
     servo_to_joint,
 )
-from drivers import HOST_STALL_S
+from drivers import HOST_STALL_S, port_error_words
 from drivers.dynamixel import codec
 from drivers.dynamixel.tables import (
     ALL_BAUD_RATES,
@@ -176,7 +176,8 @@ def _open(url: str, baud: int, timeout_s: float, device: str) -> serial.SerialBa
             exclusive=True,
         )
     except (serial.SerialException, OSError, ValueError) as exc:
-        raise CommunicationError(device, f"cannot open port {url}: {exc}") from exc
+        words = port_error_words(exc)
+        raise CommunicationError(device, f"cannot open port {url}: {words}") from exc
 
 
 def scan(

@@ -33,7 +33,7 @@ import numpy as np
 import serial
 
 from calib.model import FtCalibration, apply_ft_matrix
-from drivers import HOST_STALL_S
+from drivers import HOST_STALL_S, port_error_words
 from drivers.dynpick import codec
 from robot_runtime.errors import CommunicationError, HalError
 from robot_runtime.hal import ForceTorqueSensor, Lifecycle, Wrench
@@ -215,7 +215,9 @@ class DynPickSensor(ForceTorqueSensor):
                 exclusive=True,
             )
         except _PORT_ERRORS as exc:
-            raise CommunicationError(self.name, f"cannot open {self.port}: {exc}") from exc
+            raise CommunicationError(
+                self.name, f"cannot open {self.port}: {port_error_words(exc)}"
+            ) from exc
         self._ser = ser
         try:
             try:

@@ -37,7 +37,7 @@ import numpy as np
 import serial
 
 from calib.model import FtCalibration, apply_ft_matrix
-from drivers import HOST_STALL_S
+from drivers import HOST_STALL_S, port_error_words
 from drivers.ft300 import codec
 from robot_runtime.errors import CommunicationError, DeviceFaultError, HalError
 from robot_runtime.hal import ForceTorqueSensor, Wrench
@@ -243,7 +243,9 @@ class Ft300Sensor(ForceTorqueSensor):
                 exclusive=True,
             )
         except _PORT_ERRORS as exc:
-            raise CommunicationError(self.name, f"cannot open {self.port}: {exc}") from exc
+            raise CommunicationError(
+                self.name, f"cannot open {self.port}: {port_error_words(exc)}"
+            ) from exc
         return ser
 
     def _port_failed(self, exc: BaseException) -> CommunicationError:

@@ -55,7 +55,7 @@ import can
 import numpy as np
 
 from calib.model import CalibrationError, JointCalibration, joint_to_servo, servo_to_joint
-from drivers import HOST_STALL_S
+from drivers import HOST_STALL_S, port_error_words
 from drivers.mitcan import codec
 from drivers.mitcan.config import MitCanConfig, MitRanges
 from robot_runtime.errors import CommunicationError, DeviceFaultError
@@ -173,6 +173,7 @@ class MitCanBus(ServoBus):
         self._t_max = np.array([a.ranges.t_max_nm for a in acts])
         self._sent_buf = np.zeros(n)
         self._answered = [False] * n
+        self._reply_bytes = codec.COMMAND_LENGTH  # of the last valid reply (8 before any)
         self._t_reply = math.nan  # on the loop's clock (the stamp)
         self._t_reply_mono = math.nan  # on time.monotonic (the age of the replies)
         self._unread = False
@@ -185,6 +186,24 @@ class MitCanBus(ServoBus):
     def can_ids(self) -> tuple[int, ...]:
         """The CAN id of each joint, in the bus's joint order."""
         return tuple(self._ids)
+
+    def cycle_wire_s(self) -> float:
+        """Wire time (s) of one cycle of the control loop at the configured bit rate, the
+        limit of the cycle rate: ``read`` puts nothing on the bus (it hands back the replies
+        of the last write) and ``write`` is one transaction, an 8-byte command to each
+        actuator and its reply (of the size the actuators last answered with; 8 bytes
+        before any reply), worst-case bit stuffing (:func:`codec.transaction_wire_s`).
+        NaN when no bit rate is configured (the adapter keeps its own, unknown here)."""
+        bitrate = self.config.bitrate
+        if not bitrate:
+            return math.nan
+        return codec.transaction_wire_s(len(self._ids), bitrate, self._reply_bytes)
+
+    def read_wire_s(self) -> float:
+        """Wire time (s) of a ``read`` that has no fresh replies to hand back (torque off,
+        as in ``robot-runtime bus-doctor``): it polls, one transaction, the same wire time
+        as :meth:`cycle_wire_s`."""
+        return self.cycle_wire_s()
 
     def describe(self, index: int) -> str:
         """``"CAN id 0x03 (joint J3)"`` for the actuator at ``index``."""
@@ -315,7 +334,8 @@ class MitCanBus(ServoBus):
         except (*_LINK_ERRORS, ValueError, TypeError) as exc:
             raise CommunicationError(
                 self.name,
-                f"cannot open channel {cfg.channel!r} of CAN interface {cfg.interface!r}: {exc}",
+                f"cannot open channel {cfg.channel!r} of CAN interface {cfg.interface!r}: "
+                + port_error_words(exc),
             ) from exc
 
     def _exit_motor_mode(self, what: str, *, retries: int | None = None) -> None:
@@ -451,6 +471,7 @@ class MitCanBus(ServoBus):
             return -1
         i = self._index[r.motor_id]
         cal = self._cal[i]
+        self._reply_bytes = len(msg.data)
         self._pos_code[i] = r.position_code
         self._pos[i] = servo_to_joint(cal, r.position_rad)
         self._vel[i] = cal.direction * r.velocity_radps
@@ -526,7 +547,9 @@ def probe(
     try:
         bus = can.Bus(interface=interface, channel=channel, **kwargs)
     except Exception as exc:  # python-can raises several unrelated types here
-        raise CommunicationError(device, f"cannot open the interface: {exc}") from exc
+        raise CommunicationError(
+            device, f"cannot open the interface: {port_error_words(exc)}"
+        ) from exc
     found: dict[int, codec.MitReply] = {}
     try:
         todo = wanted

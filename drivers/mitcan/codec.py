@@ -398,3 +398,28 @@ def parse_reply(
 def position_lsb_rad(ranges: MitRanges) -> float:
     """One position code step (rad): the goal quantisation."""
     return 2.0 * ranges.p_max_rad / ((1 << P_BITS) - 1)
+
+
+# ---------------------------------------------------------------------- wire time
+
+
+def frame_bits(data_bytes: int, *, worst_case: bool = True) -> int:
+    """Bits one classical CAN data frame with an 11-bit id occupies on the wire, its 3-bit
+    interframe space included: ``8n + 47`` for ``n`` data bytes (SOF, id, RTR, IDE, r0, DLC,
+    data, CRC and its delimiter, ACK slot and delimiter, EOF, IFS); with worst-case bit
+    stuffing one more bit per four of the ``34 + 8n`` stuffed ones (SOF to CRC):
+    ``(34 + 8n - 1) // 4``.  8 bytes: 111 / 135 bits, 6 bytes: 95 / 115
+    (``protocols/README.md`` section 5)."""
+    if not 0 <= data_bytes <= 8:
+        raise ValueError(f"a classical CAN frame holds 0..8 data bytes, not {data_bytes}")
+    bits = 8 * data_bytes + 47
+    if worst_case:
+        bits += (34 + 8 * data_bytes - 1) // 4
+    return bits
+
+
+def transaction_wire_s(actuators: int, bitrate: float, reply_bytes: int = 8) -> float:
+    """Wire time (s) of one transaction of a bus of ``actuators`` at ``bitrate`` (bit/s): an
+    8-byte frame to each actuator and its reply of ``reply_bytes``, worst-case stuffing.
+    14 actuators at 1 Mbit/s: 3.78 ms with 8-byte replies, 3.50 ms with 6-byte ones."""
+    return actuators * (frame_bits(COMMAND_LENGTH) + frame_bits(reply_bytes)) / bitrate

@@ -10,8 +10,18 @@ dashboard process, ``cli`` its command line, ``attach`` the one-command ``sim --
 # neither rerun nor zenoh.
 #: The body's endpoint (``robot_runtime.transport.link.DEFAULT_ENDPOINT``).
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
-#: Rate of the 3D and 2D entities (Hz of body time).
+#: Rate of the 3D and 2D entities in a recording (``--save``) (Hz of body time).
 DEFAULT_VISUAL_HZ = 30.0
+#: Rates of a live viewer (``--web``, ``--viewer``): the 3D and 2D entities, and the time
+#: series (Hz of body time).  What a viewer without a GPU (software WebGL) keeps up with in
+#: real time; a recording gets every row of the time series (see ``docs/dashboard.md``).
+LIVE_VISUAL_HZ = 10.0
+LIVE_PLOT_HZ = 20.0
+#: How long rows gather before a live viewer gets them as one chunk per entity (s): a
+#: viewer without a GPU ingests a few chunks per frame; it adds this much to the latency.
+LIVE_BATCH_S = 0.5
+#: The time window of a live viewer's plots (s before the time cursor).
+LIVE_PLOT_WINDOW_S = 20.0
 #: Memory limit of the served or spawned viewer (rerun's syntax).
 DEFAULT_MEMORY_LIMIT = "25%"
 #: HTTP port of the web viewer and port of the viewer's gRPC server.

@@ -42,25 +42,40 @@ from typing import Any, TextIO
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from robot_runtime.dashboard import (
     DEFAULT_GRPC_PORT,
     DEFAULT_MEMORY_LIMIT,
     DEFAULT_VISUAL_HZ,
     DEFAULT_WEB_PORT,
+    LIVE_BATCH_S,
+    LIVE_PLOT_HZ,
+    LIVE_PLOT_WINDOW_S,
+    LIVE_VISUAL_HZ,
 )
-from robot_runtime.dashboard.logger import TelemetryLogger, default_blueprint
+from robot_runtime.dashboard.logger import TelemetryLogger, default_blueprint, sagittal_layout
+from robot_runtime.dashboard.scene import SceneGeometry
 from robot_runtime.description import load_description
 from robot_runtime.errors import ConfigError, LinkError, MessageError, RobotRuntimeError
 from robot_runtime.loop import trace_columns
 from robot_runtime.transport import messages
 from robot_runtime.transport.keys import Keys
-from robot_runtime.transport.link import DEFAULT_ENDPOINT, HEALTH, FifoBox, Link, LinkSettings
+from robot_runtime.transport.link import (
+    DEFAULT_ENDPOINT,
+    HEALTH,
+    FifoBox,
+    Link,
+    LinkSettings,
+    resolved_endpoints,
+)
 
 #: Application id of the recordings (groups them in the viewer).
 APPLICATION_ID = "robot_runtime_dashboard"
 #: Rows the queue between zenoh and the logger holds before the oldest is dropped.
 QUEUE_ROWS = 65536
+#: How long rows gather before they are logged together in a recording (s).
+SAVE_BATCH_S = 0.05
 #: How often the dashboard publishes its HEALTH (s).
 HEALTH_PERIOD_S = 0.5
 #: How long a viewer child may take to listen on its gRPC port (s).
@@ -78,7 +93,8 @@ class DashboardOptions:
 
     Attributes:
         robot: robot description name or path (joint names, geometry).
-        connect: the body's zenoh endpoint.
+        connect: the body's zenoh endpoint, or ``None``: the ``zenoh_config`` file's, else
+            ``DEFAULT_ENDPOINT`` (command line > file > defaults).
         prefix: the robot's key prefix (``None``: ``robots/<robot>``).
         zenoh_config: a zenoh JSON5 file (TLS, access control), or ``None``.
         mode: ``"web"``, ``"viewer"`` or ``"save"``.
@@ -87,15 +103,20 @@ class DashboardOptions:
         web_port: HTTP port of the web viewer (0: a free one).
         grpc_port: port of the viewer's gRPC server (0: a free one).
         memory_limit: memory limit of the served or spawned viewer (e.g. ``"25%"``).
-        visual_hz: rate of the 3D and 2D entities (Hz of body time).
+        visual_hz: rate of the 3D and 2D entities (Hz of body time; 0: every row), or
+            ``None``: ``DEFAULT_VISUAL_HZ`` in a recording, ``LIVE_VISUAL_HZ`` live.
+        plot_hz: rate of the time series (Hz of body time; 0: every row), or ``None``: every
+            row in a recording, ``LIVE_PLOT_HZ`` live (a viewer without a GPU keeps up).
         duration_s: stop after this long (s, wall clock), or ``None``.
         exit_after_idle_s: stop when no telemetry came for this long (s), or ``None``.
         status_every_s: period of the status line on stderr (s).
-        batch_s: how long rows gather before they are logged together (s).
+        batch_s: how long rows gather before they are logged together (s), or ``None``:
+            ``SAVE_BATCH_S`` in a recording, ``LIVE_BATCH_S`` live (fewer, larger chunks: a
+            viewer without a GPU ingests a few chunks per frame).
     """
 
     robot: str = "small14"
-    connect: str = DEFAULT_ENDPOINT
+    connect: str | None = None
     prefix: str | None = None
     zenoh_config: Path | None = None
     mode: str = "save"
@@ -104,19 +125,41 @@ class DashboardOptions:
     web_port: int = DEFAULT_WEB_PORT
     grpc_port: int = DEFAULT_GRPC_PORT
     memory_limit: str = DEFAULT_MEMORY_LIMIT
-    visual_hz: float = DEFAULT_VISUAL_HZ
+    visual_hz: float | None = None
+    plot_hz: float | None = None
     duration_s: float | None = None
     exit_after_idle_s: float | None = None
     status_every_s: float = 3.0
-    batch_s: float = 0.05
+    batch_s: float | None = None
+
+    def rates_hz(self) -> tuple[float, float]:
+        """(visual, plot) rates in Hz of body time, 0 for every row: the options', else the
+        mode's defaults (a recording: every plot row; a live viewer: what it keeps up with)."""
+        live = self.mode != "save"
+        visual = self.visual_hz
+        if visual is None:
+            visual = LIVE_VISUAL_HZ if live else DEFAULT_VISUAL_HZ
+        plot = self.plot_hz
+        if plot is None:
+            plot = LIVE_PLOT_HZ if live else 0.0
+        return visual, plot
+
+    def link_settings(self) -> LinkSettings:
+        """The dashboard's link: ``connect`` > the zenoh file's endpoints > the default."""
+        return LinkSettings(
+            connect=(self.connect,) if self.connect else (),
+            config_file=self.zenoh_config,
+            default_connect=(DEFAULT_ENDPOINT,),
+        )
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError("<command line>", "mode", self.mode, f"one of {', '.join(MODES)}")
         if self.mode == "save" and self.save_path is None:
             raise ConfigError("<command line>", "save", None, "--save needs a file name")
-        if not math.isfinite(self.visual_hz) or self.visual_hz < 0.0:
-            raise ConfigError("<command line>", "visual-hz", self.visual_hz, "must be >= 0")
+        for key, hz in (("visual-hz", self.visual_hz), ("plot-hz", self.plot_hz)):
+            if hz is not None and not (math.isfinite(hz) and hz >= 0.0):
+                raise ConfigError("<command line>", key, hz, "must be >= 0 (Hz)")
         for name in ("duration_s", "exit_after_idle_s"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0.0):
@@ -203,12 +246,13 @@ def _wait_listening(host: str, port: int, proc: subprocess.Popen[bytes], timeout
 class _Viewer:
     """Where the recording goes; owns the rerun child process, if any."""
 
-    def __init__(self, options: DashboardOptions, rec: rr.RecordingStream) -> None:
+    def __init__(
+        self, options: DashboardOptions, rec: rr.RecordingStream, blueprint: rrb.Blueprint
+    ) -> None:
         self.proc: subprocess.Popen[bytes] | None = None
         self.web_url: str | None = None
         self.grpc_url: str | None = None
         o = options
-        blueprint = default_blueprint()
         if o.mode == "save":
             assert o.save_path is not None
             o.save_path.parent.mkdir(parents=True, exist_ok=True)
@@ -270,7 +314,8 @@ def _open_link(
 ) -> Link | None:
     """A session with the body, retried every second (the body may start later) until
     ``stop``, ``duration_s`` or ``exit_after_idle_s``."""
-    settings = LinkSettings(connect=(o.connect,), config_file=o.zenoh_config)
+    settings = o.link_settings()
+    where = ", ".join(resolved_endpoints(settings)[1])
     limits = [v for v in (o.duration_s, o.exit_after_idle_s) if v is not None]
     while not stop.is_set():
         if limits and time.monotonic() - t_start >= min(limits):
@@ -278,7 +323,7 @@ def _open_link(
         try:
             return Link(settings, keys, "dashboard")
         except LinkError as exc:
-            status(f"waiting for the body at {o.connect} ({exc})")
+            status(f"waiting for the body at {where} ({exc})")
             stop.wait(1.0)
     return None
 
@@ -313,6 +358,8 @@ def run(
     stats = DashboardStats()
     t_start = time.monotonic()
     last_rx = t_start
+    # a bad zenoh file or endpoint is bad input, found before the viewer starts
+    where = ", ".join(resolved_endpoints(o.link_settings())[1])
 
     def status(text: str) -> None:
         print(f"dashboard: {text}", file=err, flush=True)
@@ -325,23 +372,36 @@ def run(
         for sig in (signal.SIGINT, signal.SIGTERM):
             installed.append((sig, signal.signal(sig, lambda *_: stop.set())))
 
-    rec = rr.RecordingStream(APPLICATION_ID)
+    # live: the SDK's batcher closes chunks as seldom as the rows are gathered (fewer chunks
+    # for a viewer that ingests a few per frame); a recording keeps rerun's default
+    batcher = rr.ChunkBatcherConfig(flush_tick=LIVE_BATCH_S) if o.mode != "save" else None
+    rec = rr.RecordingStream(APPLICATION_ID, batcher_config=batcher)
     viewer: _Viewer | None = None
     link: Link | None = None
     try:
-        viewer = _Viewer(o, rec)
+        layout = sagittal_layout(SceneGeometry(description).sagittal_bounds())
+        window = None if o.mode == "save" else LIVE_PLOT_WINDOW_S
+        viewer = _Viewer(o, rec, default_blueprint(layout, window))
         stats.web_url, stats.grpc_url = viewer.web_url, viewer.grpc_url
         if o.mode == "web":
             event(event="serving", web_url=viewer.web_url, grpc_url=viewer.grpc_url)
             status(f"web viewer at {viewer.web_url}")
         elif o.mode == "viewer":
             event(event="viewer", grpc_url=viewer.grpc_url)
-        logger = TelemetryLogger(columns, description, rec, visual_hz=o.visual_hz)
+        visual_hz, plot_hz = o.rates_hz()
+        batch_s = (
+            o.batch_s
+            if o.batch_s is not None
+            else LIVE_BATCH_S
+            if o.mode != "save"
+            else SAVE_BATCH_S
+        )
+        logger = TelemetryLogger(columns, description, rec, visual_hz=visual_hz, plot_hz=plot_hz)
         box = FifoBox(QUEUE_ROWS)
         hbox = FifoBox(256)
         link = _open_link(o, keys, stop, status, t_start)
         if link is None:
-            stats.stop_reason = f"no body answered at {o.connect}"
+            stats.stop_reason = f"no body answered at {where}"
             return stats
         link.subscribe(keys.telemetry, box)
         link.subscribe(keys.health_all, hbox)
@@ -351,7 +411,7 @@ def run(
         roles_seen: set[str] = set()
         next_status = t_start + min(1.0, o.status_every_s)
         next_health = t_start
-        status(f"waiting for telemetry on {keys.telemetry} at {o.connect}...")
+        status(f"waiting for telemetry on {keys.telemetry} at {where}...")
 
         def publish_health(now: float) -> None:
             nonlocal health_seq
@@ -432,7 +492,7 @@ def run(
                 next_status = now + o.status_every_s
                 if stats.rows == 0:
                     status(
-                        f"waiting for telemetry on {keys.telemetry} at {o.connect}... "
+                        f"waiting for telemetry on {keys.telemetry} at {where}... "
                         f"({stats.malformed} malformed)"
                     )
                 else:
@@ -440,7 +500,7 @@ def run(
                         f"{stats.rows} rows, {stats.malformed} malformed, "
                         f"{stats.queue_dropped} dropped; last {now - last_rx:.1f} s ago"
                     )
-            stop.wait(o.batch_s)
+            stop.wait(batch_s)
         else:
             stats.stop_reason = stats.stop_reason or "signal"
         drain()  # what came before the stop

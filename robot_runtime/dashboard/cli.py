@@ -16,6 +16,8 @@ from robot_runtime.dashboard import (
     DEFAULT_MEMORY_LIMIT,
     DEFAULT_VISUAL_HZ,
     DEFAULT_WEB_PORT,
+    LIVE_PLOT_HZ,
+    LIVE_VISUAL_HZ,
 )
 
 EXIT_OK, EXIT_FAULT, EXIT_USAGE = 0, 1, 2
@@ -28,9 +30,9 @@ def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="small14", help="robot description (default small14)")
     parser.add_argument(
         "--connect",
-        default=DEFAULT_CONNECT,
         metavar="ENDPOINT",
-        help=f"the body's zenoh endpoint (default {DEFAULT_CONNECT})",
+        help="the body's zenoh endpoint (default: the --zenoh-config file's, else "
+        f"{DEFAULT_CONNECT})",
     )
     parser.add_argument("--prefix", help="key prefix of the robot (default robots/<robot>)")
     parser.add_argument(
@@ -61,13 +63,21 @@ def add_dashboard_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--memory-limit",
         default=DEFAULT_MEMORY_LIMIT,
-        help=f"memory limit of the viewer, e.g. 25%% or 2GB (default {DEFAULT_MEMORY_LIMIT})",
+        help="memory limit of the viewer, e.g. 25%% or 2GB (default %(default)s)",
     )
     parser.add_argument(
         "--visual-hz",
         type=float,
-        default=DEFAULT_VISUAL_HZ,
-        help=f"rate of the 3D and 2D views (Hz of body time, default {DEFAULT_VISUAL_HZ:g})",
+        metavar="F",
+        help="rate of the 3D and 2D views (Hz of body time; 0: every tick; default "
+        f"{DEFAULT_VISUAL_HZ:g} with --save, {LIVE_VISUAL_HZ:g} live)",
+    )
+    parser.add_argument(
+        "--plot-hz",
+        type=float,
+        metavar="F",
+        help="rate of the plots (Hz of body time; 0: every tick; default every tick with "
+        f"--save, {LIVE_PLOT_HZ:g} live: what a viewer without a GPU keeps up with)",
     )
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     parser.add_argument(
@@ -111,6 +121,7 @@ def run_dashboard(args: argparse.Namespace) -> int:
             grpc_port=args.grpc_port,
             memory_limit=args.memory_limit,
             visual_hz=args.visual_hz,
+            plot_hz=args.plot_hz,
             duration_s=args.duration,
             exit_after_idle_s=args.exit_after_idle,
         )

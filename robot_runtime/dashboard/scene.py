@@ -83,6 +83,32 @@ class Sagittal:
     strip_names: tuple[str, ...]
 
 
+@dataclass(frozen=True, slots=True)
+class SagittalBounds:
+    """The extent of the sagittal view, in the frame that follows the robot (m): x forward
+    from the hip's x, z up from the ground (world z).
+
+    Attributes:
+        x_min, x_max: behind and in front of the hip (m); the robot's reach, a step either way.
+        z_min, z_max: below the ground and above the shoulder (m).
+    """
+
+    x_min: float
+    x_max: float
+    z_min: float
+    z_max: float
+
+    @property
+    def width(self) -> float:
+        """x_max - x_min (m)."""
+        return self.x_max - self.x_min
+
+    @property
+    def height(self) -> float:
+        """z_max - z_min (m)."""
+        return self.z_max - self.z_min
+
+
 class SceneGeometry:
     """Constants of the scene of one robot, built once from its description.
 
@@ -124,6 +150,22 @@ class SceneGeometry:
             "shoulders", "bar",
         )  # fmt: skip
         self.sagittal_names = (*(f"{s} leg" for s in SIDES), "trunk", "arm")
+
+    def sagittal_bounds(self, margin_m: float = 0.02) -> SagittalBounds:
+        """Where the robot can be in the sagittal view (frame of :class:`SagittalBounds`), from
+        its size alone, with ``margin_m`` (m) on every side: from the ground to the standing
+        shoulder height; behind the hip by a leg's length (a foot a step back), in front by the
+        longer of the arm's reach and a leg's length plus the toe (a foot a step forward)."""
+        m = self.model
+        leg = m.l_thigh + m.l_shank
+        toe = self.foot_length - self.ankle_from_heel
+        shoulder_z = self.ankle_height + leg + self.shoulder_from_hip
+        return SagittalBounds(
+            x_min=-(leg + self.ankle_from_heel) - margin_m,
+            x_max=max(m.l_upper + m.l_fore, leg + toe) + margin_m,
+            z_min=-margin_m,
+            z_max=shoulder_z + margin_m,
+        )
 
     @staticmethod
     def _angle(q: FloatArray, i: int) -> float:

@@ -17,9 +17,13 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 from robot_runtime import argtypes
 from robot_runtime.errors import ConfigError, LinkError, RobotRuntimeError
+
+if TYPE_CHECKING:
+    from robot_runtime.transport.link import LinkSettings
 
 EXIT_OK = 0
 EXIT_FAULT = 1
@@ -60,9 +64,9 @@ def add_body_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--listen",
-        default=DEFAULT_ENDPOINT,
         metavar="ENDPOINT",
-        help=f"zenoh endpoint to listen on (default {DEFAULT_ENDPOINT})",
+        help="zenoh endpoint to listen on (default: the --zenoh-config file's, else "
+        f"{DEFAULT_ENDPOINT})",
     )
     parser.add_argument("--prefix", help="key prefix (default robots/<robot name>)")
     parser.add_argument("--zenoh-config", type=Path, metavar="FILE", help="a zenoh JSON5 file")
@@ -72,9 +76,10 @@ def add_body_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--cmd-timeout-ms",
         type=_positive,
-        default=100.0,
+        default=250.0,
         metavar="MS",
-        help="hold when no valid command came for this long (default 100)",
+        help="hold when no valid command came for this long (default 250: over TCP's 200 ms "
+        "minimum retransmission timeout, so one lost segment does not hold the robot)",
     )
     parser.add_argument(
         "--relax-after-ms",
@@ -118,6 +123,18 @@ def add_body_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def link_settings(args: argparse.Namespace) -> LinkSettings:
+    """The body's link from ``args``: ``--listen`` > the ``--zenoh-config`` file's listen
+    endpoints > ``tcp/127.0.0.1:7447`` (loopback)."""
+    from robot_runtime.transport.link import DEFAULT_ENDPOINT, LinkSettings
+
+    return LinkSettings(
+        listen=(args.listen,) if args.listen else (),
+        config_file=args.zenoh_config,
+        default_listen=(DEFAULT_ENDPOINT,),
+    )
+
+
 def run_body(args: argparse.Namespace) -> int:
     """Run the body node of ``args`` (from :func:`add_body_arguments`); returns the exit
     status.
@@ -134,11 +151,11 @@ def run_body(args: argparse.Namespace) -> int:
     from robot_runtime.remote.watchdog import WatchdogConfig
     from robot_runtime.scenario import Scenario, load_scenario
     from robot_runtime.transport.keys import Keys
-    from robot_runtime.transport.link import LinkSettings
+    from robot_runtime.transport.link import resolved_endpoints
 
     description = load_description(args.robot)
     keys = Keys.for_robot(description.name, args.prefix)
-    settings = LinkSettings(listen=(args.listen,), config_file=args.zenoh_config)
+    settings = link_settings(args)
     try:
         watchdog = WatchdogConfig(
             cmd_timeout_ms=args.cmd_timeout_ms,
@@ -165,9 +182,7 @@ def run_body(args: argparse.Namespace) -> int:
         hardware = load_hardware(args.hardware)
     rate = rate or 200.0
     # the zenoh config is checked before anything is built (a bad file is bad input)
-    from robot_runtime.transport.link import build_config
-
-    build_config(settings)
+    listening, _connecting = resolved_endpoints(settings)
     events = EventLog(args.events)
     try:
         node = make_body_node(
@@ -198,7 +213,8 @@ def run_body(args: argparse.Namespace) -> int:
                 raise
             ready = {
                 "event": "ready",
-                "endpoint": args.listen,
+                "endpoint": listening[0] if listening else None,
+                "endpoints": list(listening),
                 "prefix": keys.prefix,
                 "pid": os.getpid(),
                 "robot": description.name,

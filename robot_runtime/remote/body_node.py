@@ -3,7 +3,7 @@
 One thread does everything, once per cycle, paced to wall-clock deadlines::
 
     presence of the brain  -> watchdog
-    service calls          -> ACK (enable, disable, estop, clear_estop, tare, status)
+    service calls          -> ACK (enable, disable, estop, clear_estop, tare, status, reset)
     Body.read              -> joint states, bar wrench (sensor frame)
     newest COMMAND         -> decode (bad: rx_bad), order (older seq: rx_stale) -> watchdog
     watchdog.step          -> event log, device actions of the new mode
@@ -17,6 +17,12 @@ Times: ``now`` is the host's monotonic clock (s), the one zenoh hand-overs are s
 and STATE stamps carry; ``t`` is body time (s): the plant's time in simulation, time since
 start on hardware.  Joint values are rad in the description's joint order; the wrench is in
 the F/T sensor's frame (N, N·m).
+
+A simulated robot that fell stays where it fell (the node latches the body time and the
+reason: ``status``'s ``fallen``, event ``fell``) until ``reset`` puts it back in its initial
+standing pose: simulated time 0, devices re-configured, torque off, mode ``inactive``, the
+physics standing still until the next enable, as after start.  A body without a reset (the
+emulated robot, hardware) refuses the call and says why.
 
 Nothing a peer sends can stop the loop: a message that does not decode is counted and
 dropped, a bus fault turns torque off (mode ``fault``) and the node keeps serving STATE and
@@ -164,6 +170,9 @@ class BodyNode:
         hang_until_enabled: with a plant, its time stands still until the first successful
             enable: the simulated robot hangs at its initial pose, as a real one hangs on its
             stand, instead of collapsing with torque off before anyone enabled it.
+        reset_plant: puts the simulated robot back in its initial pose at time 0 (the
+            devices closed meanwhile); ``None``: the ``reset`` service is refused.
+        backend: the backend's name, for the words of a refused reset.
     """
 
     def __init__(
@@ -180,6 +189,8 @@ class BodyNode:
         on_close: Sequence[Callable[[], None]] = (),
         still_radps: float = STILL_RADPS,
         hang_until_enabled: bool = True,
+        reset_plant: Callable[[], None] | None = None,
+        backend: str | None = None,
     ) -> None:
         if not (math.isfinite(cycle_dt_s) and cycle_dt_s > 0.0):
             raise ValueError(f"body node: cycle_dt_s must be finite and > 0, got {cycle_dt_s}")
@@ -234,7 +245,12 @@ class BodyNode:
         self._last_rx_bad = ""
         self.period_stats_ms = (math.nan, math.nan)
         self.stopped = threading.Event()
+        self.hang_until_enabled = hang_until_enabled
         self._hanging = plant is not None and hang_until_enabled
+        self.reset_plant = reset_plant
+        self.backend = backend or ("sim" if plant is not None else "hardware")
+        #: when (body time, s) and why the simulated robot fell; ``None``: standing
+        self.fallen: tuple[float, str] | None = None
 
     # ------------------------------------------------------------------------ set-up
 
@@ -304,13 +320,18 @@ class BodyNode:
         finally:
             self._shutdown("stop requested" if stop.is_set() else "duration reached")
 
+    def _listening(self) -> tuple[str, ...]:
+        if self.link is not None:
+            return self.link.listening
+        return self.settings.listen
+
     def _start(self) -> None:
         t = self.body_time()
         self.events.record(
             t,
             "started",
             f"body node up: {self.description.name}, {1.0 / self.dt:g} Hz, "
-            f"prefix {self.keys.prefix}, listening on {', '.join(self.settings.listen) or '-'}",
+            f"prefix {self.keys.prefix}, listening on {', '.join(self._listening()) or '-'}",
             self.wd.mode,
             cmd_timeout_ms=self.config.cmd_timeout_ms,
             relax_after_ms=self.config.relax_after_ms,
@@ -610,6 +631,8 @@ class BodyNode:
             return ok, words
         if name == "tare":
             return self._tare(int(args.get("samples", TARE_SAMPLES)), now)
+        if name == "reset":
+            return self._reset(now, t)
         return False, f"refused: unknown service {name!r}"
 
     def _enable(self, now: float, t: float) -> tuple[bool, str]:
@@ -650,6 +673,58 @@ class BodyNode:
         self._last_seq = None
         self._hanging = False
         return wd.enable(now)
+
+    def _reset(self, now: float, t: float) -> tuple[bool, str]:
+        """The ``reset`` service (see the module docstring)."""
+        if self.reset_plant is None or self.plant is None:
+            if self.backend == "emulated":
+                why = (
+                    "the emulated robot lives behind its emulators, which keep their own state: "
+                    "restart `robot-runtime body --backend emulated` to start it afresh"
+                )
+            else:
+                why = (
+                    "a real robot's pose cannot be reset from here: stand it up (or put it on "
+                    "its stand) by hand, then enable"
+                )
+            return False, (
+                f"refused: reset is for the simulated body; this body is {self.backend}: {why}"
+            )
+        ok, why = self.wd.reset(now, "operator reset (service)")
+        if not ok:
+            return False, why
+        body = self.body
+        # torque off and the devices closed while the world is put back; configured again
+        # afterwards, so the servos' and the sensor's state is that of a fresh start
+        for t_e, event, words in body.close_quietly(t):
+            self.events.record(t_e, event, words, self.wd.mode)
+        self.reset_plant()
+        self._t0 = self.plant.time_s
+        t0 = self.body_time()
+        if body.estopped:
+            body.clear_estop(t0)
+        body.sensor.bias_force_n[:] = 0.0  # untared, as at start: the next brain tares
+        body.sensor.bias_torque_nm[:] = 0.0
+        self.protection.reset()
+        self._protection_stop = None
+        self._sensor_ok = True
+        self._wrench_fresh_t = math.nan
+        self._wrench_stamp = math.nan
+        self._last_seq = None
+        self._hanging = self.hang_until_enabled
+        self.fallen = None
+        try:
+            body.configure(t0)
+            self._readable = True
+        except HalError as exc:
+            self.counters.hal_errors += 1
+            self._readable = False
+            self.wd.fault(now, f"reset: {exc}")
+            return False, f"refused: the devices did not come back up after the reset: {exc}"
+        return True, (
+            "the simulated robot is back in its initial standing pose (body time 0); torque "
+            f"off{why}: enable to re-arm"
+        )
 
     def _tare(self, samples: int, now: float) -> tuple[bool, str]:
         mode = self.wd.mode
@@ -702,6 +777,10 @@ class BodyNode:
             "estop_reason": self.wd.estop_reason,
             "fault_reason": self.wd.fault_reason,
             "protection_stop": self._protection_stop,
+            "backend": self.backend,
+            "fallen": None
+            if self.fallen is None
+            else {"t_s": self.fallen[0], "reason": self.fallen[1]},
             "speed_scale": [float(v) for v in self.body.safety.speed_scale],
             "t": self.body_time(),
             "rate_hz": 1.0 / self.dt,
@@ -759,6 +838,14 @@ class BodyNode:
             out.bar_internal_n = tr.bar_internal_n
             out.support = tr.support
             out.fell = tr.fell
+            if tr.fell is not None and self.fallen is None:
+                self.fallen = (st.t, tr.fell)
+                how = (
+                    "robot-runtime reset puts it back on its feet"
+                    if self.reset_plant is not None
+                    else "restart the body to start it afresh"
+                )
+                self._record("fell", f"the simulated robot has fallen: {tr.fell} ({how})")
         self._state_seq += 1
         if self._state_pub is None:
             return
@@ -862,11 +949,13 @@ def _parse_args(name: str, text: str) -> dict[str, Any]:
 @dataclass(slots=True)
 class BackendParts:
     """A body backend ready for :class:`BodyNode`: the body, the plant (``None`` on
-    hardware) and what to close after the devices."""
+    hardware), what to close after the devices, and what puts the simulated robot back in its
+    initial pose (``None``: no reset, emulated and hardware)."""
 
     body: Body
     plant: Plant | None
     on_close: tuple[Callable[[], None], ...] = ()
+    reset: Callable[[], None] | None = None
 
 
 def _operator(scenario: Scenario, params: ControllerParams) -> object:
@@ -922,7 +1011,7 @@ def build_backend(
     try:
         if backend == "sim":
             robot = body_backend("sim")(description, controller, operator, cycle_dt_s, opts)
-            return BackendParts(robot.body, robot.plant)
+            return BackendParts(robot.body, robot.plant, reset=robot.reset)
         if hardware is None:
             raise ConfigError("--hardware", "", None, "the emulated backend needs --hardware")
         hip, q0 = initial_pose(description, controller)
@@ -965,6 +1054,8 @@ def make_body_node(
             watchdog,
             events,
             on_close=parts.on_close,
+            reset_plant=parts.reset,
+            backend=backend,
         )
     except BaseException:
         parts.body.close_quietly()

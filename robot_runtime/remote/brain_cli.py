@@ -1,5 +1,5 @@
 """Command line of the brain side: ``robot-runtime brain``, the service commands
-(``enable``, ``disable``, ``estop``, ``clear-estop``, ``tare``, ``status``) and
+(``enable``, ``disable``, ``estop``, ``clear-estop``, ``tare``, ``status``, ``reset``) and
 ``robot-runtime sim --split`` (the body in a child process, the brain here).
 
 Exit status as everywhere: 0 success; 1 the run ended in a fault, a fall, or the body went
@@ -46,6 +46,7 @@ SERVICE_COMMANDS = {
     "clear-estop": "clear_estop",
     "tare": "tare",
     "status": "status",
+    "reset": "reset",
 }
 #: How long ``sim --split`` waits for the body's ready line (s): it imports MuJoCo and builds
 #: the robot first, slow on a loaded machine.
@@ -61,16 +62,26 @@ def _error(text: str) -> None:
 # ------------------------------------------------------------------------------ arguments
 
 
-def _add_link_arguments(p: argparse.ArgumentParser, robot_required: bool) -> None:
+def _add_link_arguments(p: argparse.ArgumentParser, brain: bool) -> None:
+    from robot_runtime.transport.link import DEFAULT_ENDPOINT
+
     p.add_argument(
         "--connect",
-        required=True,
         metavar="ENDPOINT",
-        help="the body's endpoint, e.g. tcp/127.0.0.1:7447",
+        help="the body's endpoint, e.g. tcp/127.0.0.1:7447 (default: the --zenoh-config "
+        f"file's, else {DEFAULT_ENDPOINT})",
     )
-    if robot_required:
-        p.add_argument("--robot", required=True, help="robot name or TOML path")
-        p.add_argument("--prefix", help="key prefix of the robot (default robots/ROBOT)")
+    if brain:
+        p.add_argument(
+            "--robot",
+            help="robot name or TOML path (default: the robot of the body it connects to; it "
+            "is an error if the body runs another one)",
+        )
+        p.add_argument(
+            "--prefix",
+            help="key prefix of the robot (default robots/ROBOT, or the one prefix a body is "
+            "present on)",
+        )
     else:
         who = p.add_mutually_exclusive_group()
         who.add_argument("--robot", default="small14", help="robot name (default small14)")
@@ -83,7 +94,7 @@ def add_brain_arguments(p: argparse.ArgumentParser) -> None:
     from robot_runtime.argtypes import duration as _duration
     from robot_runtime.argtypes import positive_ms
 
-    _add_link_arguments(p, robot_required=True)
+    _add_link_arguments(p, brain=True)
     p.add_argument("--controller", help="controller name or TOML path (default: the scenario's)")
     p.add_argument(
         "--scenario",
@@ -103,7 +114,7 @@ def add_brain_arguments(p: argparse.ArgumentParser) -> None:
         "--state-timeout-ms",
         type=positive_ms,
         metavar="MS",
-        help="no STATE for this long and the body counts as hung (default 150 ms; a killed "
+        help="no STATE for this long and the body counts as hung (default 300 ms; a killed "
         "body is noticed at once by its presence token)",
     )
     p.add_argument("--out", type=Path, help="output folder (default: results/brain-SCENARIO)")
@@ -114,7 +125,7 @@ def add_brain_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_service_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments of the service commands (``enable``, ``status``...)."""
-    _add_link_arguments(p, robot_required=False)
+    _add_link_arguments(p, brain=False)
     p.add_argument("--timeout", type=float, default=2.0, metavar="S", help="wait for the reply (s)")
 
 
@@ -136,12 +147,28 @@ def _keys(robot: str, prefix: str | None) -> Keys:
     return Keys.for_robot(robot, prefix)
 
 
-def _link_settings(args: argparse.Namespace) -> LinkSettings:
-    from robot_runtime.transport.link import LinkSettings
+def link_settings(args: argparse.Namespace) -> LinkSettings:
+    """The link of a connecting command: ``--connect`` > the ``--zenoh-config`` file's
+    endpoints > the body's default endpoint."""
+    from robot_runtime.transport.link import DEFAULT_ENDPOINT, LinkSettings
 
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise ConfigError(str(args.zenoh_config), "", None, "no such zenoh config file")
-    return LinkSettings(connect=(args.connect,), config_file=args.zenoh_config)
+    return LinkSettings(
+        connect=(args.connect,) if args.connect else (),
+        config_file=args.zenoh_config,
+        default_connect=(DEFAULT_ENDPOINT,),
+    )
+
+
+def _link_options(args: argparse.Namespace) -> str:
+    """The link options of ``args`` as a user would type them again (for hints)."""
+    words = []
+    if args.connect:
+        words.append(f"--connect {args.connect}")
+    if args.zenoh_config is not None:
+        words.append(f"--zenoh-config {args.zenoh_config}")
+    return " ".join(words)
 
 
 # -------------------------------------------------------------------------------- outputs
@@ -209,9 +236,26 @@ def _brain(
     enable: bool,
     out: Path,
     extra: dict[str, Any] | None = None,
+    reset_hint: bool = True,
 ) -> int:
     """Run the brain and write its outputs; setup errors are bad input (exit 2)."""
+    from robot_runtime.recording import make_header, run_info
     from robot_runtime.remote.brain_node import run_brain
+
+    # what this run is, served to a recorder (record --connect) so its file replays as is
+    info = run_info(
+        make_header(
+            description,
+            prefix=keys.prefix,
+            source="brain",
+            params=params,
+            scenario=scenario.name,
+            control_dt_s=scenario.control_dt_s,
+            duration_s=scenario.duration_s,
+            seed=scenario.seed,
+            clock="split",
+        )
+    )
 
     show = not args.quiet and sys.stderr.isatty()
 
@@ -225,9 +269,10 @@ def _brain(
 
     def connected() -> None:
         if not enable and not args.quiet:
+            how = " ".join(w for w in ("robot-runtime enable", _link_options(args)) if w)
             print(
                 f"robot-runtime: brain: connected to {keys.prefix}; waiting for the body to be "
-                f"enabled (robot-runtime enable --connect {args.connect} --prefix {keys.prefix})",
+                f"enabled ({how} --prefix {keys.prefix})",
                 file=sys.stderr,
                 flush=True,
             )
@@ -245,29 +290,169 @@ def _brain(
             on_report=report,
             on_connected=connected,
             progress=progress if show else None,
+            info=info,
         )
     except LinkError as exc:
         _error(str(exc))
         return EXIT_USAGE
     if show:
         print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
-    return write_outputs(args, brain, params, description, scenario, out, extra)
+    status = write_outputs(args, brain, params, description, scenario, out, extra)
+    if brain.result.fell is not None and reset_hint:
+        # only a simulated body knows it fell; it stays down until it is reset
+        print(
+            f"robot-runtime: brain: the simulated robot has fallen; `{_reset_command(args)}` "
+            "puts it back on its feet, then enable",
+            file=sys.stderr,
+            flush=True,
+        )
+    return status
+
+
+def _reset_command(args: argparse.Namespace) -> str:
+    """``robot-runtime reset`` with the endpoint, zenoh file and prefix of ``args``."""
+    words = ["robot-runtime reset"]
+    if getattr(args, "connect", None):
+        words.append(f"--connect {args.connect}")
+    if getattr(args, "zenoh_config", None) is not None:
+        words.append(f"--zenoh-config {args.zenoh_config}")
+    if getattr(args, "prefix", None):
+        words.append(f"--prefix {args.prefix}")
+    return " ".join(words)
+
+
+def find_body(
+    settings: LinkSettings, prefix: str, search: bool, timeout_s: float
+) -> tuple[str, str | None]:
+    """The prefix and robot name of the body a brain is to drive, asked by its ``status``
+    service, retried until ``timeout_s`` (s) so that a body started a moment later is found.
+
+    Args:
+        settings: the link (endpoints, zenoh file).
+        prefix: the prefix to ask first.
+        search: no prefix was given: when no body answers on ``prefix`` and a body is present
+            on exactly one other prefix, that one is asked.
+        timeout_s: how long to keep asking (s).
+
+    Returns:
+        (prefix, robot): the robot is ``None`` when the body's status does not name it.
+
+    Raises:
+        LinkError: no body answered within ``timeout_s`` (naming the prefixes that have one),
+            or the endpoint cannot be reached.
+    """
+    from robot_runtime.transport.keys import ANY_BODY_PRESENCE, Keys, prefix_of_presence
+    from robot_runtime.transport.link import Link
+
+    deadline = time.monotonic() + timeout_s
+    link = Link(settings, Keys(prefix), "brain")
+    try:
+        seen: list[str] = []
+        while True:
+            try:
+                seen = sorted({prefix_of_presence(k) for k in link.present(ANY_BODY_PRESENCE)})
+            except Exception:  # the access-control list may deny it: ask the prefix only
+                seen = []
+            others = [p for p in seen if p != prefix]
+            ask = others[0] if search and prefix not in seen and len(others) == 1 else prefix
+            left = max(0.2, min(1.0, deadline - time.monotonic()))
+            try:
+                ok, text = link.call("status", "", left, keys=Keys(ask))
+            except LinkError:
+                ok, text = False, ""
+            if ok:
+                try:
+                    status = json.loads(text)
+                except ValueError:
+                    status = {}
+                robot = status.get("robot") if isinstance(status, dict) else None
+                return ask, robot if isinstance(robot, str) and robot else None
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(0.1)
+    finally:
+        link.close()
+    where = (
+        f"bodies are present on: {', '.join(seen)} (give --robot or --prefix)"
+        if seen
+        else "no body is present on any prefix there"
+    )
+    raise LinkError(prefix, f"no body answered on this prefix within {timeout_s:.1f} s; {where}")
+
+
+def _brain_robot(
+    args: argparse.Namespace, scenario: Scenario, settings: LinkSettings
+) -> tuple[RobotDescription, Keys]:
+    """The robot a brain drives and its keys: ``--robot`` if given, else the robot of the body
+    it connects to (its ``status``), else the scenario's.  An explicit ``--robot`` that is not
+    the body's robot is bad input; so is, without ``--robot``, a scenario written for another
+    robot than the body's.
+
+    Raises:
+        ConfigError: an unknown robot, ``--robot`` naming another robot than the body's, or a
+            scenario of another robot.
+        LinkError: no body answered (see :func:`find_body`).
+    """
+    from robot_runtime.description import load_description
+    from robot_runtime.transport.keys import Keys, check_prefix, default_prefix
+
+    explicit = load_description(args.robot) if args.robot else None
+    if args.prefix is not None:
+        check_prefix(args.prefix, "--prefix")
+    name = explicit.name if explicit is not None else scenario.robot
+    first = args.prefix or default_prefix(name)
+    timeout_s = _brain_settings(args).connect_timeout_s
+    prefix, body_robot = find_body(settings, first, args.prefix is None, timeout_s)
+    if explicit is not None:
+        if body_robot is not None and body_robot != explicit.name:
+            raise ConfigError(
+                "--robot",
+                "",
+                args.robot,
+                f"the body on {prefix} runs robot {body_robot!r}, not {explicit.name!r}: leave "
+                "--robot out to drive the body's robot, or start the body with this one",
+            )
+        return explicit, Keys(prefix)
+    robot = body_robot or scenario.robot
+    if robot != scenario.robot:
+        raise ConfigError(
+            "--scenario",
+            "",
+            scenario.name,
+            f"is written for robot {scenario.robot!r}, but the body on {prefix} runs "
+            f"{robot!r}: pick a scenario of {robot!r}, or pass --robot {robot} to run this "
+            "one on it anyway",
+        )
+    try:
+        description = load_description(robot)
+    except ConfigError as exc:
+        raise ConfigError(
+            "--robot",
+            "",
+            None,
+            f"the body on {prefix} runs robot {robot!r}, which is not known here ({exc}); "
+            "pass --robot NAME or --robot FILE.toml",
+        ) from None
+    return description, Keys(prefix)
 
 
 def cmd_brain(args: argparse.Namespace) -> int:
-    """``robot-runtime brain``: the controller here, the body at ``--connect``."""
+    """``robot-runtime brain``: the controller here, the body at ``--connect`` (or the
+    ``--zenoh-config`` file's endpoint); the robot is ``--robot``'s or the body's."""
     from robot_runtime.control.params import load_params
-    from robot_runtime.description import load_description
     from robot_runtime.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
     if args.duration is not None:
         scenario = scenario.with_duration(args.duration)
-    description = load_description(args.robot)
     params = load_params(args.controller or scenario.controller)
-    keys = _keys(description.name, args.prefix)
-    settings = _link_settings(args)
+    settings = link_settings(args)
     out = _out_dir(args.out or Path("results") / f"brain-{scenario.name}")
+    try:
+        description, keys = _brain_robot(args, scenario, settings)
+    except LinkError as exc:
+        _error(str(exc))
+        return EXIT_USAGE
     return _brain(args, description, params, scenario, keys, settings, args.enable, out)
 
 
@@ -282,9 +467,9 @@ def cmd_service(args: argparse.Namespace) -> int:
 
     name = SERVICE_COMMANDS[args.command]
     keys = _keys(args.robot, args.prefix)
-    settings = _link_settings(args)
+    settings = link_settings(args)
     try:
-        link = Link(settings, keys, "dashboard")
+        link = Link(settings, keys, args.command)
     except LinkError as exc:
         _error(str(exc))
         return EXIT_USAGE
@@ -308,8 +493,17 @@ def cmd_service(args: argparse.Namespace) -> int:
         except ValueError:
             print(text)
     else:
-        print(f"{args.command}: {'ok' if ok else 'refused'}" + (f": {text}" if text else ""))
+        print(service_line(args.command, ok, text))
     return EXIT_OK if ok else EXIT_FAULT
+
+
+def service_line(command: str, ok: bool, text: str) -> str:
+    """The one line a service command prints: ``COMMAND: ok|refused[: the body's words]``,
+    the verdict said once even when the body's words start with it."""
+    from robot_runtime.transport.messages import ack_words
+
+    words = ack_words(text)
+    return f"{command}: {'ok' if ok else 'refused'}" + (f": {words}" if words else "")
 
 
 # -------------------------------------------------------------------------- sim --split
@@ -460,6 +654,7 @@ def run_split(
                 True,
                 out,
                 {"split": {"endpoint": where, "body_pid": body.proc.pid}},
+                reset_hint=False,  # the body ends with this command
             )
         finally:
             if recorder is not None:

@@ -16,7 +16,7 @@ two stand-ins:
 Failure detection (the acceptance figure: the brain stops commanding and reports within
 200 ms of the body's death): the body's liveliness token going away wakes the brain at once
 (zenoh notices a killed process in a few ms); a body that stops publishing while its token
-stays (hung, link cut) is noticed after ``state_timeout_s`` (0.15 s) without a STATE (counted
+stays (hung, link cut) is noticed after ``state_timeout_s`` (0.3 s) without a STATE (counted
 from the brain's wake-up when the host stalled the brain itself: ``LinkStats.stalls``); a body
 whose mode leaves ``active``/``rearm`` (hold, relaxed, e-stop, fault, disabled) is reported
 with the mode and the body's words.  Each is a
@@ -81,8 +81,9 @@ class BrainSettings:
     """Timeouts of the brain (all s).
 
     Attributes:
-        state_timeout_s: no valid STATE for this long and the body is lost (0.15 s: 30 cycles
-            at 200 Hz, well inside the 200 ms acceptance figure).
+        state_timeout_s: no valid STATE for this long and the body is lost (0.3 s: over
+            TCP's 200 ms minimum retransmission timeout, so one lost segment or a short stall
+            of a loaded host is not a lost body; a killed body is noticed at once by its token).
         connect_timeout_s: how long to wait for the body's presence and first STATE.
         enable_timeout_s: how long to wait for the body to become active (after our enable
             call, or for someone else's when the brain does not enable); ``None``: forever.
@@ -92,7 +93,7 @@ class BrainSettings:
         health_period_s: period of the brain's HEALTH messages.
     """
 
-    state_timeout_s: float = 0.15
+    state_timeout_s: float = 0.3
     connect_timeout_s: float = 3.0
     enable_timeout_s: float | None = 5.0
     call_timeout_s: float = 2.0
@@ -394,6 +395,8 @@ class RemoteBody:
         Raises:
             LinkError: none within ``connect_timeout_s``, naming the prefix and the prefixes
                 on which a body is present (the "wrong robot prefix" error).
+            LifecycleError: the body is a simulated robot that has fallen (the words say how
+                to reset it).
         """
         if self._connected:
             return
@@ -405,6 +408,7 @@ class RemoteBody:
                 break
             self.feed.wait_next(min(left, 0.05))
         if self.feed.state is not None and self.feed.present:
+            self._refuse_fallen(self.feed.state)
             self._connected = True
             return
         try:
@@ -427,6 +431,47 @@ class RemoteBody:
             f"a body is present but sent no valid STATE within "
             f"{self.settings.connect_timeout_s:.1f} s{why}",
         )
+
+    def reset_hint(self) -> str:
+        """The command that resets this body (its endpoint, zenoh file and prefix)."""
+        from robot_runtime.transport.keys import default_prefix
+
+        s = self.link.settings
+        words = ["robot-runtime reset"]
+        words += [f"--connect {e}" for e in s.connect]
+        if s.config_file is not None:
+            words.append(f"--zenoh-config {s.config_file}")
+        elif not s.connect:  # the endpoint the brain connected to by default
+            words += [f"--connect {e}" for e in s.default_connect]
+        if self.link.keys.prefix != default_prefix("small14"):
+            words.append(f"--prefix {self.link.keys.prefix}")
+        return " ".join(words)
+
+    def _refuse_fallen(self, state: msg.State) -> None:
+        """A simulated robot lying on the floor is no start for a run: say how to reset it.
+
+        Raises:
+            LifecycleError: the STATE's truth says the robot has fallen.
+        """
+        fell = state.truth.fell if state.truth is not None else None
+        if fell is None:
+            return
+        when = ""
+        backend = "sim"
+        try:
+            _ok, text = self.link.call("status", "", self.settings.service_timeout_s)
+            status = json.loads(text)
+            fallen = status.get("fallen")
+            if isinstance(fallen, dict) and isinstance(fallen.get("t_s"), int | float):
+                when = f"at {float(fallen['t_s']):.2f} s: "
+            backend = str(status.get("backend") or "sim")
+        except (LinkError, ValueError, AttributeError):
+            pass
+        if backend == "sim":
+            todo = f"run `{self.reset_hint()}` then enable"
+        else:  # the emulated robot has no reset: its emulators keep their own state
+            todo = f"the {backend} body cannot reset it: restart the body process, then enable"
+        raise LifecycleError(self.name, f"the simulated robot has fallen ({when}{fell}); {todo}")
 
     def configure(self, t: float = math.nan) -> None:
         """Connect (see :meth:`connect`); the body's devices are already up."""
@@ -471,7 +516,7 @@ class RemoteBody:
             except LinkError as exc:
                 raise CommunicationError(self.name, f"enable: {exc}") from None
             if not ok:
-                raise LifecycleError(self.name, f"refused to enable: {text}")
+                raise LifecycleError(self.name, f"refused to enable: {msg.ack_words(text)}")
             state = self._wait_mode(FOLLOWING, self.settings.call_timeout_s)
         else:
             self._event(t, "waiting", "for the body to be enabled (robot-runtime enable)")
@@ -758,6 +803,7 @@ def run_brain(
     on_report: Callable[[str], None] | None = None,
     on_connected: Callable[[], None] | None = None,
     progress: Callable[[float], None] | None = None,
+    info: dict[str, Any] | None = None,
 ) -> BrainResult:
     """Connect to the body under ``keys``, run the paper's closed loop on it for
     ``duration_s`` (s) at ``control_dt_s`` (s), end with the body disabled (or e-stopped on a
@@ -769,11 +815,15 @@ def run_brain(
     Args:
         on_report: called with one line the moment the body is found lost.
         on_connected: called once the body is present and its STATE flows.
+        info: what this run is, as JSON values (the keys of a recording's header that replay
+            needs: :func:`robot_runtime.recording.run_info`), served on ``P/info/brain``
+            for a recorder; ``None``: not served.
 
     Raises:
         ConfigError: a bad zenoh file or endpoint.
         LinkError: the endpoint cannot be reached, or no body on the prefix (names the
             prefixes that have one); raised before anything is commanded.
+        LifecycleError: the body is a fallen simulated robot (reset it first).
     """
     from robot_runtime.control.paper import PaperController
     from robot_runtime.loop import run_closed_loop
@@ -785,6 +835,9 @@ def run_brain(
     stats = LinkStats(capacity=ticks)
     link = Link(link_settings, keys, "brain")
     try:
+        if info is not None:
+            # before the presence token: a recorder that sees the token can ask at once
+            link.offer(link.keys.info("brain"), msg.encode_ack(True, json.dumps(info)))
         link.announce("brain")
         feed = StateFeed(link, len(description.joints), stats)
         body = RemoteBody(link, description, feed, s, enable, control_dt_s, on_report)

@@ -10,6 +10,11 @@ events).  Zenoh's threads only queue; a writer thread drains the boxes every
 message is written as it arrived, malformed ones included; the header ``seq`` of each stream
 is checked on the way (:class:`~robot_runtime.recording.SeqCheck`).
 
+When a brain's presence token appears, the writer thread asks it what its run is
+(``P/info/brain``: robot, scenario, controller parameters, control period) and writes the
+answer as a ``brain_info`` event, so that ``replay`` rebuilds the run without being told
+(``docs/recording.md``); a brain that does not answer gets a ``brain_info_missing`` event.
+
 Times are the recorder's ``time.monotonic`` (s) at the moment zenoh handed the payload over.
 """
 
@@ -44,6 +49,8 @@ from robot_runtime.transport.link import FifoBox, Link, LinkSettings
 BOX_CAPACITY = 5000
 #: How often the writer thread drains the boxes (s).
 DRAIN_PERIOD_S = 0.02
+#: How long the writer thread waits for a brain to describe its run (s).
+INFO_TIMEOUT_S = 1.0
 
 
 @dataclass(slots=True)
@@ -79,11 +86,19 @@ class StreamStats:
 
 
 class _EventBox(FifoBox):
-    """Presence changes, as JSON event payloads."""
+    """Presence changes, as JSON event payloads; a brain that appeared is also noted for the
+    writer thread, which asks it for its run."""
+
+    def __init__(self, capacity: int, brain_key: str) -> None:
+        super().__init__(capacity)
+        self.brain_key = brain_key
+        self.brain_appeared = threading.Event()
 
     def presence(self, key: str, alive: bool) -> None:
         """Queue one presence change (zenoh's thread)."""
         self.put(json.dumps({"event": "presence", "key": key, "alive": alive}).encode())
+        if alive and key == self.brain_key:
+            self.brain_appeared.set()
 
 
 class Recorder:
@@ -118,7 +133,7 @@ class Recorder:
             s: FifoBox(BOX_CAPACITY)
             for s in (STATE, COMMAND_STREAM, TELEMETRY, HEALTH_BODY, HEALTH_BRAIN)
         }
-        self._events = _EventBox(BOX_CAPACITY)
+        self._events = _EventBox(BOX_CAPACITY, keys.presence("brain"))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: str | None = None
@@ -163,8 +178,34 @@ class Recorder:
         try:
             while not self._stop.wait(self.drain_period_s):
                 self.drain()
+                if self._events.brain_appeared.is_set():
+                    self._events.brain_appeared.clear()
+                    self.fetch_brain_info()
         except Exception as exc:
             self.error = f"{type(exc).__name__}: {exc}"
+
+    def fetch_brain_info(self, timeout_s: float = INFO_TIMEOUT_S) -> dict[str, Any] | None:
+        """Ask the brain for its run (``P/info/brain``) and write it as a ``brain_info``
+        event; ``None`` (and a ``brain_info_missing`` event) when no valid answer came."""
+        payload = self.link.fetch(self.keys.info("brain"), timeout_s)
+        info: dict[str, Any] | None = None
+        why = "no answer"
+        if payload is not None:
+            try:
+                _h, ok, text = msg.decode_ack(payload)
+                value = json.loads(text) if ok else None
+                if isinstance(value, dict):
+                    info = value
+                else:
+                    why = "not a JSON object"
+            except (MessageError, ValueError) as exc:
+                why = str(exc)
+        # through the event box: written by the next drain, in arrival order, and counted
+        if info is None:
+            self._events.put(json.dumps({"event": "brain_info_missing", "reason": why}).encode())
+            return None
+        self._events.put(json.dumps({"event": "brain_info", "info": info}).encode())
+        return info
 
     def drain(self) -> int:
         """Write everything queued, in arrival order; returns how many records."""
@@ -197,6 +238,9 @@ class Recorder:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
+        if self._events.brain_appeared.is_set() and self.error is None:
+            self._events.brain_appeared.clear()
+            self.fetch_brain_info()  # a brain that came just before the stop
         self.link.close()
         try:
             self.drain()

@@ -11,6 +11,7 @@ the mode into device actions.  Modes (:data:`robot_runtime.transport.messages.MO
         +---disable---- hold --relax_after--> relaxed
     any --estop--> estop (latched) --clear_estop--> inactive
     any but estop --device fault--> fault --enable (the node recovers the devices first)--> rearm
+    any but rearm/active --reset (simulated body: back on its feet)--> inactive
 
 * Not enabled (inactive, hold, relaxed, estop, fault): commands are ignored and counted.
 * ``enable`` re-arms from the measured positions: the goal sent is
@@ -60,6 +61,7 @@ EVENTS = (
     "fault",
     "sensor_fault",
     "body_stalled",
+    "reset",
 )
 
 
@@ -78,7 +80,8 @@ class WatchdogConfig:
             resume (see the module docstring); ``False`` counts the stall against the brain.
     """
 
-    cmd_timeout_ms: float = 100.0
+    # over TCP's 200 ms minimum retransmission timeout: one lost segment must not hold the robot
+    cmd_timeout_ms: float = 250.0
     relax_after_ms: float = 1000.0
     relax_action: str = "torque_off"
     rearm_ramp_s: float = 1.0
@@ -239,6 +242,24 @@ class Watchdog:
         self.estop_reason = None
         self._to(INACTIVE, "estop_cleared", f"e-stop cleared (was: {was}); torque stays off", now)
         return True, "e-stop cleared: inactive, enable to re-arm"
+
+    def reset(self, now: float, reason: str) -> tuple[bool, str]:
+        """Back to the state after start (``inactive``, torque off, no e-stop or fault
+        latched): the simulated robot was put back in its initial pose.  Refused while a
+        brain drives the body (rearm, active): disable first."""
+        if self.mode in DRIVEN:
+            return False, (
+                f"refused: the body is {self.mode}, following a brain: disable it (or stop the "
+                "brain) before a reset"
+            )
+        was = self.mode
+        cleared = f"; e-stop unlatched (was: {self.estop_reason})" if was == ESTOP else ""
+        self.estop_reason = None
+        self.fault_reason = None
+        self._ramp_start = math.nan
+        self._hold_since = math.nan
+        self._to(INACTIVE, "reset", f"{reason} (from {was}){cleared}; torque off", now)
+        return True, cleared
 
     # -------------------------------------------------------------------------- inputs
 

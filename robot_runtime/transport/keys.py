@@ -8,9 +8,12 @@ Layout (``P`` is the robot's prefix, ``robots/<robot name>`` unless told otherwi
     P/health/<role>      any   -> any    counters and timing, a few times a second    (HEALTH)
     P/presence/<role>    liveliness tokens of body, brain and dashboard
     P/svc/<service>      queryables on the body; the reply is the acknowledgement     (ACK)
+    P/info/brain         queryable on the brain: its run (robot, scenario, controller
+                         parameters, control period) as JSON, for a recorder          (ACK)
 
-Services: ``enable``, ``disable``, ``estop``, ``clear_estop``, ``tare``, ``status``.  The
-access-control list of ``configs/zenoh/lan-secure.json5`` is written against these keys.
+Services: ``enable``, ``disable``, ``estop``, ``clear_estop``, ``tare``, ``status``, ``reset``
+(simulated body only).  The access-control list of ``configs/zenoh/lan-secure.json5`` is
+written against these keys.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from robot_runtime.errors import ConfigError
 #: Who takes part, one presence token each.
 ROLES = ("body", "brain", "dashboard")
 #: Services of the body (queryables).
-SERVICES = ("enable", "disable", "estop", "clear_estop", "tare", "status")
+SERVICES = ("enable", "disable", "estop", "clear_estop", "tare", "status", "reset")
 
 _CHUNK = re.compile(r"[A-Za-z0-9_\-.]+")
 
@@ -107,6 +110,11 @@ class Keys:
         """The queryable of service ``name``."""
         _check(name, SERVICES, "service")
         return f"{self.prefix}/svc/{name}"
+
+    def info(self, role: str) -> str:
+        """The queryable where ``role`` describes its run (the brain: ``P/info/brain``)."""
+        _check(role, ROLES, "role")
+        return f"{self.prefix}/info/{role}"
 
     @property
     def services_all(self) -> str:

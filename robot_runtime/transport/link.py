@@ -5,7 +5,10 @@ Defaults (see ``docs/deploy.md``): multicast and gossip scouting off, explicit e
 the body listens on ``tcp/127.0.0.1:7447`` and the others connect to it; an endpoint on an
 unspecified address (``0.0.0.0``, ``[::]``) is refused: name the interface.  ``--zenoh-config
 FILE`` loads a zenoh JSON5 file (TLS, user and password, access control); the runtime still
-turns both kinds of scouting off in it, and ``--listen``/``--connect`` replace its endpoints.
+turns both kinds of scouting off in it.  Endpoints follow the project's precedence (command
+line > file > built-in defaults): ``--listen``/``--connect`` replace the file's, the file's
+replace the defaults (:attr:`LinkSettings.default_listen`, :attr:`LinkSettings.default_connect`),
+and a file that names no listen endpoint never gets zenoh's own default (every interface).
 
 Zenoh runs callbacks on its own threads.  Ours only hand data over: a :class:`Mailbox` keeps
 the newest payload of a key (latest wins, older ones are counted as superseded), a
@@ -44,6 +47,8 @@ TX_QUEUE_BATCHES = 16
 CLOSE_TIMEOUT_S = 2.0
 
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/(.+)$")
+#: zenoh's own ``listen/endpoints`` when a file names none (every interface: never used).
+_ZENOH_DEFAULT_LISTEN = zenoh.Config().get_json("listen/endpoints")
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,12 +106,20 @@ def check_endpoint(endpoint: str, source: str = "<command line>", key: str = "en
 class LinkSettings:
     """Where a session listens and connects, and from which zenoh file.
 
+    Endpoints are resolved by :func:`build_config` in the order command line > file >
+    defaults: ``listen``/``connect`` (given explicitly, e.g. by ``--listen``) win over the
+    file's endpoints, which win over ``default_listen``/``default_connect``.
+
     Attributes:
-        listen: endpoints to listen on (the body: ``DEFAULT_ENDPOINT`` unless told).
-        connect: endpoints to connect to (brain, dashboard: the body's).
+        listen: endpoints to listen on, given explicitly (empty: not given).
+        connect: endpoints to connect to, given explicitly (empty: not given).
         config_file: a zenoh JSON5 file, or ``None`` for the secure defaults.
         lease_ms: liveliness lease (ms).
         connect_timeout_ms: how long to try ``connect`` before failing (ms).
+        default_listen: where to listen when neither ``listen`` nor the file says (the body:
+            ``(DEFAULT_ENDPOINT,)``).
+        default_connect: where to connect when neither ``connect`` nor the file says (brain,
+            dashboard and the service commands: ``(DEFAULT_ENDPOINT,)``).
     """
 
     listen: tuple[str, ...] = ()
@@ -114,19 +127,22 @@ class LinkSettings:
     config_file: Path | None = None
     lease_ms: int = DEFAULT_LEASE_MS
     connect_timeout_ms: int = CONNECT_TIMEOUT_MS
+    default_listen: tuple[str, ...] = ()
+    default_connect: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        for e in self.listen:
+        for e in (*self.listen, *self.default_listen):
             check_endpoint(e, key="listen")
-        for e in self.connect:
+        for e in (*self.connect, *self.default_connect):
             check_endpoint(e, key="connect")
 
 
 def build_config(settings: LinkSettings) -> zenoh.Config:
-    """The zenoh config of ``settings`` (see the module docstring).
+    """The zenoh config of ``settings`` (see the module docstring), its endpoints resolved.
 
     Raises:
-        ConfigError: the zenoh file is missing or malformed (zenoh's words, with the file).
+        ConfigError: the zenoh file is missing or malformed (zenoh's words, with the file), or
+            an endpoint is bad (naming where it came from).
     """
     if settings.config_file is not None:
         path = settings.config_file
@@ -139,14 +155,31 @@ def build_config(settings: LinkSettings) -> zenoh.Config:
         except Exception as exc:  # zenoh raises ZError with the parser's words
             raise ConfigError(str(path), "", None, f"not a valid zenoh config: {exc}") from None
         source = str(path)
+        # zenoh's own listen default (every interface) means the file named none
+        file_listens = config.get_json("listen/endpoints") != _ZENOH_DEFAULT_LISTEN
+        file_connects = bool(_endpoints(config, "connect/endpoints"))
     else:
         config = zenoh.Config()
         source = "<defaults>"
+        file_listens = file_connects = False
+    # command line > file > defaults
+    listen: tuple[str, ...] | None = settings.listen or (
+        None if file_listens else settings.default_listen
+    )
+    connect: tuple[str, ...] | None = settings.connect or (
+        None if file_connects else settings.default_connect
+    )
+    if listen is not None:
+        _insert(config, "listen/endpoints", list(listen), source)
+    if connect is not None:
+        _insert(config, "connect/endpoints", list(connect), source)
+    listens = _endpoints(config, "listen/endpoints")
+    connects = _endpoints(config, "connect/endpoints")
     # A side that only connects is a client: the body (a peer) routes between its clients,
     # so a dashboard connected to the body sees the brain's telemetry (peers do not forward
-    # each other's traffic).
-    mode = "client" if settings.connect and not settings.listen else "peer"
-    _insert(config, "mode", mode, source, keep=settings.config_file is not None)
+    # each other's traffic).  A mode the file sets is kept.
+    mode = "client" if connects and not listens else "peer"
+    _insert(config, "mode", mode, source, keep=True)
     _insert(config, "scouting/multicast/enabled", False, source)
     _insert(config, "scouting/gossip/enabled", False, source)
     _insert(config, "transport/link/tx/lease", settings.lease_ms, source)
@@ -155,20 +188,27 @@ def build_config(settings: LinkSettings) -> zenoh.Config:
     # More batches absorb such stalls without ever blocking the loop longer than before.
     for priority in ("real_time", "data_high", "data", "data_low"):
         _insert(config, f"transport/link/tx/queue/size/{priority}", TX_QUEUE_BATCHES, source)
-    if settings.listen or settings.config_file is None:
-        _insert(config, "listen/endpoints", list(settings.listen), source)
-    elif config.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints"):
-        # a file naming no listen endpoint would get zenoh's default (every interface)
-        _insert(config, "listen/endpoints", [], source)
-    if settings.connect or settings.config_file is None:
-        _insert(config, "connect/endpoints", list(settings.connect), source)
     if settings.config_file is not None:
         _check_file_endpoints(config, source)
     # endpoints from the file (e.g. tls/ ones of a secure set) get the same bounded connect
-    if settings.connect or _endpoints(config, "connect/endpoints"):
+    if connects:
         _insert(config, "connect/timeout_ms", settings.connect_timeout_ms, source)
         _insert(config, "connect/exit_on_failure", True, source)
     return config
+
+
+def resolved_endpoints(settings: LinkSettings) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The (listen, connect) endpoints a session of ``settings`` uses, after the command line >
+    file > defaults precedence (for messages and the body's ready line).
+
+    Raises:
+        ConfigError: as :func:`build_config`.
+    """
+    config = build_config(settings)
+    return (
+        tuple(_endpoints(config, "listen/endpoints")),
+        tuple(_endpoints(config, "connect/endpoints")),
+    )
 
 
 def _insert(config: zenoh.Config, key: str, value: Any, source: str, keep: bool = False) -> None:
@@ -207,7 +247,7 @@ def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
         LinkError: an endpoint that cannot be bound or reached, in one sentence naming it.
     """
     config = build_config(settings)
-    connect = list(settings.connect) or _endpoints(config, "connect/endpoints")
+    connect = _endpoints(config, "connect/endpoints")
     try:
         return zenoh.open(config)
     except Exception as exc:
@@ -221,7 +261,7 @@ def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
                 where,
                 f"{who}: nothing answers there after {settings.connect_timeout_ms} ms ({hint})",
             ) from None
-        where = ", ".join(settings.listen or connect) or "zenoh"
+        where = ", ".join(_endpoints(config, "listen/endpoints") or connect) or "zenoh"
         raise LinkError(where, f"{who}: zenoh could not open the session: {words}") from None
 
 
@@ -334,13 +374,20 @@ class Link:
     Args:
         settings: endpoints and zenoh file.
         keys: the robot's keys.
-        who: ``"body"``, ``"brain"`` or ``"dashboard"`` (for messages and the presence token).
+        who: who opens it, for messages (``"body"``, ``"brain"``, ``"dashboard"``, or a
+            command's name such as ``"status"``).
+
+    Attributes:
+        listening: the endpoints it listens on, after the command line > file > defaults
+            precedence.
+        connecting: the endpoints it connects to, likewise.
     """
 
     def __init__(self, settings: LinkSettings, keys: Keys, who: str) -> None:
         self.settings = settings
         self.keys = keys
         self.who = who
+        self.listening, self.connecting = resolved_endpoints(settings)
         self.session = open_session(settings, who)
         self._declared: list[Any] = []
         self._closed = False
@@ -388,6 +435,30 @@ class Link:
         finally:
             call.query.drop()
 
+    def offer(self, key: str, payload: bytes) -> None:
+        """Declare a queryable on ``key`` that answers every query with ``payload`` (fixed
+        bytes: zenoh's thread replies at once, nothing is queued)."""
+
+        def handler(query: zenoh.Query) -> None:
+            try:
+                query.reply(query.key_expr, payload)
+            finally:
+                query.drop()  # type: ignore[no-untyped-call]
+
+        self._declared.append(self.session.declare_queryable(key, handler))
+
+    def fetch(self, key: str, timeout_s: float = 1.0) -> bytes | None:
+        """The payload of the first reply of a query on ``key`` (:meth:`offer`), or ``None``
+        when nobody answered within ``timeout_s`` (s) or the answer was an error."""
+        try:
+            replies = self.session.get(key, timeout=timeout_s)
+            for reply in replies:
+                if reply.ok is not None:
+                    return bytes(reply.ok.payload.to_bytes())
+        except Exception:  # a closing session, a denied query: nothing to fetch
+            return None
+        return None
+
     def announce(self, role: str) -> None:
         """Declare the liveliness token of ``role`` under the robot's prefix."""
         self._declared.append(self.session.liveliness().declare_token(self.keys.presence(role)))
@@ -409,8 +480,11 @@ class Link:
         replies = self.session.liveliness().get(key, timeout=timeout_s)
         return [str(r.ok.key_expr) for r in replies if r.ok is not None]
 
-    def call(self, name: str, args: str = "", timeout_s: float = 2.0) -> tuple[bool, str]:
-        """Call service ``name`` of the robot; returns (ok, words).
+    def call(
+        self, name: str, args: str = "", timeout_s: float = 2.0, keys: Keys | None = None
+    ) -> tuple[bool, str]:
+        """Call service ``name`` of the robot (of ``keys``, default this link's); returns
+        (ok, words).
 
         Raises:
             LinkError: no body answered within ``timeout_s`` (or its reply was malformed).
@@ -418,7 +492,7 @@ class Link:
         from robot_runtime.errors import MessageError
         from robot_runtime.transport.messages import decode_ack, encode_request
 
-        key = self.keys.service(name)
+        key = (keys or self.keys).service(name)
         replies = self.session.get(key, payload=encode_request(args), timeout=timeout_s)
         for reply in replies:
             if reply.ok is None:

@@ -553,6 +553,16 @@ def decode_ack(buf: bytes | bytearray | memoryview) -> tuple[Header, bool, str]:
     return _decode_text(buf, ACK)
 
 
+def ack_words(text: str) -> str:
+    """The words of an ACK without a leading verdict (``"refused: "``, ``"ok: "``), for a
+    caller that states the verdict itself (``enable: refused: the e-stop is latched``)."""
+    words = text.strip()
+    head, sep, rest = words.partition(":")
+    if sep and head.strip().lower() in ("ok", "refused"):
+        return rest.strip()
+    return words
+
+
 def encode_request(args: str = "", seq: int = 0, stamp: float = 0.0) -> bytes:
     """A service call's payload: arguments as text (a JSON object, or empty)."""
     return _encode_text(REQUEST, True, args, seq, stamp)

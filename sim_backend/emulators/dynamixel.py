@@ -896,6 +896,13 @@ class DynamixelEmulator:
         with self.lock:
             return self._by_id(servo_id).torque_on
 
+    def all_torque_on(self) -> bool:
+        """Whether every servo still on the bus has Torque Enable 1 (at least one is): the
+        moment a host has enabled the whole robot (:class:`sim_backend.emulated.EmulatedRobot`)."""
+        with self.lock:
+            live = [s for s in self._servos if s.online]
+            return bool(live) and all(s.torque_on for s in live)
+
     # ------------------------------------------------------------------ fault injection
 
     def set_crc_error_rate(self, rate: float) -> None:

@@ -455,6 +455,13 @@ class MitCanEmulator:
         with self.lock:
             return self._get(joint).motor_mode
 
+    def all_torque_on(self) -> bool:
+        """Whether every actuator still on the bus is in motor mode (at least one is): the
+        moment a host has enabled the whole robot (:class:`sim_backend.emulated.EmulatedRobot`)."""
+        with self.lock:
+            live = [a for a in self._actuators if not a.missing] if not self._gone else []
+            return bool(live) and all(a.motor_mode for a in live)
+
     def received_goals_rad(self, joints: Sequence[str] | None = None) -> FloatArray:
         """The last position goal each actuator received, in joint radians (through the
         mounting and zero); NaN for one that never received a command."""
