@@ -110,17 +110,12 @@ def run_header(
         None,
     )  # fmt: skip
     if info is not None:
-        for key in RUN_KEYS:
-            value = info.get(key)
-            if value is None:
-                continue
-            old = header.get(key)
-            if old is not None and old != value and key in _NOTED_KEYS:
-                notes.append(
-                    f"the header's {key} ({_short(old)}) is not what the brain ran "
-                    f"({_short(value)}): the brain's is replayed"
-                )
-            header[key] = value
+        _take_over(
+            header,
+            {key: info.get(key) for key in RUN_KEYS},
+            notes,
+            "the header's {key} ({old}) is not what the brain ran ({new}): the brain's is replayed",
+        )
     if scenario is None and controller is None:
         return header, notes
     from robot_runtime.control.params import load_params
@@ -143,18 +138,28 @@ def run_header(
         duration_s=sc.duration_s if sc is not None else None,
         seed=sc.seed if sc is not None else None,
     )
-    for key in ("scenario", "control_dt_s", "duration_s", "seed", "controller", "params"):
-        value = told[key]
+    _take_over(
+        header,
+        {
+            k: told[k]
+            for k in ("scenario", "control_dt_s", "duration_s", "seed", "controller", "params")
+        },
+        notes,
+        "the recording's {key} ({old}) is replaced by the command line's ({new})",
+    )
+    return header, notes
+
+
+def _take_over(header: dict[str, Any], values: dict[str, Any], notes: list[str], note: str) -> None:
+    """Set every value of ``values`` that is not None into ``header``; a noted key whose value
+    changes adds ``note`` (formatted with ``key``, ``old`` and ``new``) to ``notes``."""
+    for key, value in values.items():
         if value is None:
             continue
         old = header.get(key)
         if old is not None and old != value and key in _NOTED_KEYS:
-            notes.append(
-                f"the recording's {key} ({_short(old)}) is replaced by the command line's "
-                f"({_short(value)})"
-            )
+            notes.append(note.format(key=key, old=_short(old), new=_short(value)))
         header[key] = value
-    return header, notes
 
 
 def _short(value: object) -> str:

@@ -226,6 +226,29 @@ def _out_dir(out: Path) -> Path:
     return out
 
 
+def _split_header(
+    description: RobotDescription,
+    keys: Keys,
+    params: ControllerParams,
+    scenario: Scenario,
+    source: str,
+) -> dict[str, Any]:
+    """The recording header of a split run (the brain's run info, ``sim --split --record``)."""
+    from robot_runtime.recording import make_header
+
+    return make_header(
+        description,
+        prefix=keys.prefix,
+        source=source,
+        params=params,
+        scenario=scenario.name,
+        control_dt_s=scenario.control_dt_s,
+        duration_s=scenario.duration_s,
+        seed=scenario.seed,
+        clock="split",
+    )
+
+
 def _brain(
     args: argparse.Namespace,
     description: RobotDescription,
@@ -239,23 +262,11 @@ def _brain(
     reset_hint: bool = True,
 ) -> int:
     """Run the brain and write its outputs; setup errors are bad input (exit 2)."""
-    from robot_runtime.recording import make_header, run_info
+    from robot_runtime.recording import run_info
     from robot_runtime.remote.brain_node import run_brain
 
     # what this run is, served to a recorder (record --connect) so its file replays as is
-    info = run_info(
-        make_header(
-            description,
-            prefix=keys.prefix,
-            source="brain",
-            params=params,
-            scenario=scenario.name,
-            control_dt_s=scenario.control_dt_s,
-            duration_s=scenario.duration_s,
-            seed=scenario.seed,
-            clock="split",
-        )
-    )
+    info = run_info(_split_header(description, keys, params, scenario, source="brain"))
 
     show = not args.quiet and sys.stderr.isatty()
 
@@ -626,20 +637,9 @@ def run_split(
         settings = LinkSettings(connect=(where,))
         recorder = None
         if getattr(args, "record", None) is not None:
-            from robot_runtime.recording import make_header
             from robot_runtime.remote.recorder import Recorder
 
-            header = make_header(
-                description,
-                prefix=keys.prefix,
-                source="record",
-                params=params,
-                scenario=scenario.name,
-                control_dt_s=scenario.control_dt_s,
-                duration_s=scenario.duration_s,
-                seed=scenario.seed,
-                clock="split",
-            )
+            header = _split_header(description, keys, params, scenario, source="record")
             recorder = Recorder(settings, keys, args.record, header)
             recorder.start()
             recorder.wait_first_state(3.0)
