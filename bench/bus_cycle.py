@@ -169,21 +169,27 @@ def dynamixel_cycle(
         bus.activate()
         goal = bus.read().position_rad.copy()
         faults = 0
-        warm = 0
-        while warm < warmup:
+
+        def cycle() -> bool:
+            """One read and write; ``False`` after a stall of the loaded machine longer than
+            every retry (counted, the link recovered: such a cycle measures the host, not the
+            bus, and is left out).  More than 10 such stalls end the run."""
+            nonlocal faults
             try:
                 bus.read()
                 bus.write(goal)
             except CommunicationError:
-                # a stall of the loaded machine longer than every retry, in the warm-up:
-                # counted with the others below, the link recovered
                 faults += 1
                 if faults > 10:
                     raise
                 bus.recover()
                 bus.activate()
-                continue
-            warm += 1
+                return False
+            return True
+
+        warm = 0
+        while warm < warmup:
+            warm += cycle()
         retries0 = bus.stats.retries
         durations: list[float] = []
         link = emulator.link_stats if emulator is not None else None
@@ -191,19 +197,8 @@ def dynamixel_cycle(
         cpu0 = time.thread_time()
         while len(durations) < cycles:
             t0 = time.perf_counter()
-            try:
-                bus.read()
-                bus.write(goal)
-            except CommunicationError:
-                # a stall of the machine longer than every retry: counted, the link
-                # recovered, the cycle left out (it measures the host, not the bus)
-                faults += 1
-                if faults > 10:
-                    raise
-                bus.recover()
-                bus.activate()
-                continue
-            durations.append(time.perf_counter() - t0)
+            if cycle():
+                durations.append(time.perf_counter() - t0)
         cpu = time.thread_time() - cpu0
         if link is not None:
             cpu -= link.serve_cpu_s + link.wait_cpu_s - not_driver0

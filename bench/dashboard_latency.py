@@ -73,6 +73,7 @@ from tests.test_dashboard_web import (  # noqa: E402
     latency_s,
     measure,
     reads_top_bar,
+    sim_web_command,
     stop,
     wait_serving,
 )
@@ -199,29 +200,21 @@ def command(case: str, seconds: float, out: Path) -> list[str]:
     run_s = SETTLE_S + RENDER_TIMEOUT_S + 2 * SHOT_TIMEOUT_S + seconds
     if case == "peer":
         return [sys.executable, str(Path(__file__).resolve()), "--feed", "--seconds", f"{run_s:g}"]
-    return [
-        sys.executable,
-        "-m",
-        "robot_runtime",
-        "sim",
-        "--scenario",
-        "push_forward",
-        "--realtime",
-        "--dashboard",
-        "web",
-        "--duration",
-        f"{run_s:g}",
-        "--out",
-        str(out),
-        "--no-plots",
-    ]
+    return sim_web_command(run_s, out)
 
 
 def watch(
-    case: str, chromium: str, tesseract: str, seconds: float, every: float, size: tuple[int, int]
+    case: str,
+    chromium: str,
+    tesseract: str,
+    seconds: float,
+    every: float,
+    size: tuple[int, int],
+    shots: Path | None = None,
 ) -> Watch:
     """Start ``case``, open its viewer, wait for its data, then read the top bar every ``every``
-    s for ``seconds`` s; the case's process group is ended before this returns."""
+    s for ``seconds`` s (each screenshot saved to ``shots`` when given); the case's process
+    group is ended before this returns."""
     w = Watch(case)
     with tempfile.TemporaryDirectory(prefix="dashboard-latency-") as tmp:
         proc = subprocess.Popen(
@@ -254,8 +247,12 @@ def watch(
                 w.shown_after_s = waited
                 t0 = time.monotonic()
                 while time.monotonic() - t0 < seconds:
-                    rgb = decode_png(page.screenshot(SHOT_TIMEOUT_S))
+                    png = page.screenshot(SHOT_TIMEOUT_S)
+                    rgb = decode_png(png)
                     at = time.monotonic() - t0
+                    if shots is not None:
+                        shots.mkdir(parents=True, exist_ok=True)
+                        (shots / f"{case}-{at:03.0f}s.png").write_bytes(png)
                     text = read_text(TopBar.crop(rgb), tesseract)
                     w.readings.append((at, text, latency_s(text)))
                     time.sleep(every)
@@ -287,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width", type=int, default=WIDTH, help="window width (px)")
     ap.add_argument("--height", type=int, default=HEIGHT, help="window height (px)")
     ap.add_argument("--markdown", action="store_true", help="print a Markdown table")
+    ap.add_argument("--shots", type=Path, metavar="DIR", help="save every screenshot in DIR")
     ap.add_argument("--feed", action="store_true", help=argparse.SUPPRESS)  # the peer's feeder
     args = ap.parse_args(argv)
     if not (math.isfinite(args.seconds) and args.seconds > 0):
@@ -309,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     watches = []
     for case in cases:
         print(f"{case}: watching for {args.seconds:g} s...", file=sys.stderr, flush=True)
-        watches.append(watch(case, chromium, tesseract, args.seconds, args.every, size))
+        watches.append(watch(case, chromium, tesseract, args.seconds, args.every, size, args.shots))
     peer = next((w for w in watches if w.case == "peer" and not w.error), None)
 
     def ratio(w: Watch) -> str:

@@ -79,6 +79,8 @@ bench takes about 90 s.
 ``--markdown`` prints the header line, the tables (round trips, ratios, deadline misses) and
 the lines printed beside them as a list.
 
+Issue 13's impairment table (split runs across network namespaces): ``bench/link_impair.py``.
+
     .venv/bin/python bench/link.py [--count 2000] [--warmup 200] [--split-seconds 60]
                                    [--no-split] [--markdown]
 """

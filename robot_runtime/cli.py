@@ -90,6 +90,15 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="pace the loop to wall-clock time (physics sim scenarios)",
     )
+    from robot_runtime import ratewatch
+
+    sim.add_argument(
+        "--rate-floor",
+        type=ratewatch.floor_argument,
+        default=ratewatch.FLOOR_FRACTION,
+        metavar="F",
+        help="with --realtime (or --split: the brain's): " + ratewatch.FLOOR_HELP,
+    )
     sim.add_argument("--quiet", action="store_true", help="print nothing but errors")
     sim.add_argument(
         "--split",
@@ -417,6 +426,16 @@ def _run_session(
         rec.on_tick if rec is not None else None,
         attachment.on_tick if attachment is not None else None,
     )
+    watch = None
+    if realtime:  # lockstep runs as fast as it can: no rate to keep
+        from robot_runtime.ratewatch import RateEvent, RateMonitor
+
+        watch = RateMonitor(1.0 / dt, floor_fraction=args.rate_floor)
+
+    def on_rate(t: float, ev: RateEvent) -> None:
+        if not args.quiet:
+            print(f"  t {t:6.1f} s: {ev.event}: {ev.words}", file=sys.stderr, flush=True)
+
     try:
         result = session.run_sim_session(
             description,
@@ -430,6 +449,8 @@ def _run_session(
             progress=progress if show else None,
             wrap_body=rec.wrap_body if rec is not None else None,
             on_tick=on_tick,
+            rate=watch,
+            on_rate=on_rate,
         )
     except BaseException:
         if rec is not None:

@@ -36,6 +36,7 @@ from typing import Any
 
 from robot_runtime import registry
 from robot_runtime.config import Table, load_toml, resolve
+from robot_runtime.ratewatch import FLOOR_FRACTION, LOW_FRACTION
 
 SERVO_BUS_KINDS = ("dynamixel", "mitcan")
 FT_KINDS = ("ft300", "dynpick")
@@ -77,12 +78,14 @@ class FtSensorConfig:
 
 @dataclass(frozen=True, slots=True)
 class HardwareConfig:
-    """A body's hardware: one servo bus and one F/T sensor."""
+    """A body's hardware: one servo bus and one F/T sensor; ``rate_floor``: the fraction
+    of the control rate below which ``run`` stops (:mod:`robot_runtime.ratewatch`; 0: never)."""
 
     name: str
     source: str
     servo_bus: ServoBusConfig
     ft_sensor: FtSensorConfig
+    rate_floor: float = 0.5
 
     def with_ports(
         self,
@@ -123,6 +126,11 @@ def parse_hardware(root: Table, source: str) -> HardwareConfig:
     """Build a :class:`HardwareConfig` from a parsed TOML table."""
     hw = root.table("hardware", required=False)
     hw.text("summary", "")
+    rate_floor = hw.number("rate_floor", FLOOR_FRACTION, lo=0.0)
+    if rate_floor >= LOW_FRACTION:
+        raise hw.error(
+            "rate_floor", rate_floor, f"must be < {LOW_FRACTION:g} (a fraction of the control rate)"
+        )
     sb = root.table("servo_bus")
     kind = sb.text("kind", choices=SERVO_BUS_KINDS)
     if kind == "dynamixel":
@@ -154,4 +162,5 @@ def parse_hardware(root: Table, source: str) -> HardwareConfig:
             kind, port, baud, interface, channel, bitrate, timeout, retries, mit
         ),
         ft_sensor=FtSensorConfig(ft_kind, ft_port, ft_baud, ft_stale),
+        rate_floor=rate_floor,
     )

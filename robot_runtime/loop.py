@@ -34,6 +34,7 @@ from robot_runtime.description import RobotDescription
 from robot_runtime.errors import CommunicationError, ControlError, HalError
 from robot_runtime.model.sagittal import SagittalModel
 from robot_runtime.protection import Protection
+from robot_runtime.ratewatch import RateEvent, RateMonitor
 from robot_runtime.safety import SafetyStage
 
 FloatArray = NDArray[np.float64]
@@ -313,6 +314,10 @@ def run_closed_loop(
     progress: Callable[[float], None] | None = None,
     on_tick: Callable[[FloatArray], None] | None = None,
     protection: Protection | None = None,
+    rate: RateMonitor | None = None,
+    bus_retries: Callable[[], int | None] | None = None,
+    on_rate: Callable[[float, RateEvent], None] | None = None,
+    rate_hold_only: bool = False,
 ) -> LoopResult:
     """Bring the body up (configure, enable holding the present pose, tare the F/T sensor
     unloaded), run the loop for ``duration_s``, end in a safe state (torque off).
@@ -339,6 +344,19 @@ def run_closed_loop(
             speed factors go to the body's safety stage, its events to the events list; at
             ``stop`` the robot is held and the run ends (torque off), the fault naming the
             joint (default: none, the speed limits stay as they are).
+        rate: the watch of the achieved rate (:mod:`robot_runtime.ratewatch`), fed once a
+            tick after ``on_tick`` with the wall-clock time, the bus retries of the tick,
+            the row's ``rtt_ms`` and whether the tick was late (realtime: past its deadline;
+            else its own work longer than the period); its events go to the events list
+            (and to ``on_rate``, with the tick's time), and a ``rate_floor`` holds the robot
+            and ends the run like a protection stop, the fault saying ``rate below floor
+            (...)`` (default: no watch).
+        bus_retries: the servo bus's retries so far (``None``: not counted), for ``rate``.
+        on_rate: called with the tick's time (s) and each event of ``rate``, before a
+            ``rate_floor`` holds the robot (e.g. to print it, or to stop the run its own way).
+        rate_hold_only: a ``rate_floor`` holds and ends the loop without turning torque off
+            (the brain: the body's watchdog takes the robot down its own ladder); default:
+            torque off after the hold, as after a protection stop.
     """
     model = SagittalModel.from_description(description)
     ctrl = controller or PaperController(model, params)
@@ -395,6 +413,10 @@ def run_closed_loop(
             progress,
             on_tick,
             protection,
+            rate,
+            bus_retries,
+            on_rate,
+            rate_hold_only,
         )
     except BaseException:
         body.estop(plant.time_s - t0, "the loop stopped on an unexpected error")
@@ -438,6 +460,10 @@ def _loop(
     progress: Callable[[float], None] | None,
     on_tick: Callable[[FloatArray], None] | None = None,
     protection: Protection | None = None,
+    rate: RateMonitor | None = None,
+    bus_retries: Callable[[], int | None] | None = None,
+    on_rate: Callable[[float, RateEvent], None] | None = None,
+    rate_hold_only: bool = False,
 ) -> tuple[int, str | None, str | None, float | None, int, bool]:
     """The ticks of :func:`run_closed_loop`; returns (ticks run, fault, fall, fall time,
     overruns, held)."""
@@ -448,6 +474,7 @@ def _loop(
     last_stamp, last_fresh = math.nan, 0.0
     last_t = math.nan
     held = False
+    retries0 = bus_retries() if bus_retries is not None else None
     every = max(1, n // 20)
     perf = time.perf_counter_ns
     deadline = last_wall = time.perf_counter()
@@ -536,10 +563,12 @@ def _loop(
             k += 1
             break
         plant.advance(dt)
+        late = tick_us > dt * 1e6
         if realtime:
             deadline += dt
             now = time.perf_counter()
-            if now < deadline:
+            late = now >= deadline
+            if not late:
                 time.sleep(deadline - now)
             else:
                 overruns += 1
@@ -550,6 +579,29 @@ def _loop(
         last_wall = wall_now
         if on_tick is not None:
             on_tick(row)
+        if rate is not None:
+            retries = 0
+            if bus_retries is not None:
+                now_retries = bus_retries()
+                if now_retries is not None and retries0 is not None:
+                    retries = now_retries - retries0
+                retries0 = now_retries
+            # the row's round trip (the brain's telemetry hook fills it; NaN in one process)
+            rtt_s = row[i_tick + 3] * 1e-3
+            for rev in rate.tick(wall_now, retries=retries, rtt_s=rtt_s, overrun=late):
+                body.events.append(BodyEvent(t, rev.event, rev.words))
+                if on_rate is not None:
+                    on_rate(t, rev)
+            if rate.stop is not None:  # below the floor: a controlled stop
+                why = rate.stop.words
+                fault = f"t = {t:.3f} s: {why}"
+                try:
+                    body.hold(t, why)
+                    held = not rate_hold_only
+                except HalError as exc:
+                    body.estop(t, f"{why}, and holding failed: {exc}")
+                k += 1  # this tick's row is complete
+                break
         if progress is not None and k % every == 0:
             progress(k / n)
     else:

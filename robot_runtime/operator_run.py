@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from robot_runtime import bringup, pacing, terminal
+from robot_runtime import bringup, pacing, ratewatch, terminal
 from robot_runtime.argtypes import add_hardware_arguments
 from robot_runtime.argtypes import duration as positive_duration
 from robot_runtime.body import Body, BodyEvent
@@ -96,6 +96,14 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="record every observation, command and trace row of the run (docs/recording.md); "
         "complete up to the moment the run stops",
+    )
+    parser.add_argument(
+        "--rate-floor",
+        type=ratewatch.floor_argument,
+        metavar="F",
+        help=ratewatch.FLOOR_HELP.replace(
+            "(default ", "(default: the hardware config's rate_floor, else "
+        ),
     )
 
 
@@ -279,9 +287,11 @@ def status_printer(
     print_line: Callable[[str], None],
     every_s: float = STATUS_EVERY_S,
     clock: Callable[[], float] = time.monotonic,
+    warning: Callable[[], str | None] | None = None,
 ) -> Callable[[FloatArray], None]:
     """A per-tick hook printing one status line every ``every_s``: state, steps, bar force,
-    stability margin, hottest joint, loop rate."""
+    stability margin, hottest joint, loop rate, and ``warning()`` when it gives one (the rate
+    watch's ``⚠ rate low: ... (cause)``)."""
     cols = trace_columns(joint_names)
     i = {c: cols.index(c) for c in ("t", "phase", "step_count", "f_x", "margin_static")}
     i_period = cols.index("period_us")
@@ -311,6 +321,7 @@ def status_printer(
             f"  t {row[i['t']]:6.1f} s | {state:<14} | steps {int(row[i['step_count']]):3d} | "
             f"bar f_x {row[i['f_x']]:+6.2f} N | margin {row[i['margin_static']]:+.3f} m | "
             f"hottest {hot} | {rate:5.0f} Hz"
+            + (f" | {w}" if warning is not None and (w := warning()) else "")
         )
 
     return hook
@@ -539,7 +550,18 @@ def run_operator(args: argparse.Namespace) -> int:
         + (f"{args.duration:.1f} s" if args.duration is not None else "until Ctrl-C")
         + " (tares the F/T sensor first)"
     )
-    status_line = status_printer(description.joint_names, out)
+    floor = args.rate_floor if args.rate_floor is not None else hardware.rate_floor
+    watch = ratewatch.RateMonitor(1.0 / dt, floor_fraction=floor)
+
+    def on_rate(t: float, ev: ratewatch.RateEvent) -> None:
+        if ev.event == ratewatch.RATE_FLOOR:
+            out(f"  ✗ t {t:6.1f} s: {ev.words}: holding, then torque off")
+            plant.request_stop(ev.words)  # the usual stop: held HOLD_S, then torque off
+        else:
+            mark = "⚠" if ev.event == ratewatch.RATE_LOW else "✓"
+            out(f"  {mark} t {t:6.1f} s: {ev.event}: {ev.words}")
+
+    status_line = status_printer(description.joint_names, out, warning=watch.warning)
     on_tick = status_line
     loop_body: Any = wrapped
     rec = None
@@ -593,6 +615,9 @@ def run_operator(args: argparse.Namespace) -> int:
             on_tick=on_tick,
             protection=protection,
             ft_timeout_s=ft_timeout,
+            rate=watch,
+            bus_retries=lambda: _bus_retries(body.bus),
+            on_rate=on_rate,
         )
     finally:
         if previous is not None:
@@ -617,14 +642,22 @@ def run_operator(args: argparse.Namespace) -> int:
     rate = pacing.rate_report(
         result, dt, None if retries0 is None or retries1 is None else retries1 - retries0
     )
-    summary["rate"] = rate.as_dict()
+    summary["rate"] = rate.as_dict() | {
+        "rate_low_episodes": watch.episodes,
+        "floor_fraction": watch.floor_fraction,
+        "floor_stop": watch.stop.words if watch.stop is not None else None,
+    }
     written = [
         report.write_summary(folder, summary),
         session.write_session_trace(folder, result, args.trace_format),
     ]
     status = summary["status"]
     ran = f"{summary['duration_s']:.1f} s, {summary['step_count']} steps"
-    if status == "ok" and not rate.kept:  # not ok, not a fault: exit status 0 (issue 12)
+    if watch.stop is not None:  # the loop stopped on the floor (its fault says so)
+        out(f"✗ run: stopped: {watch.stop.words}, {ran}: held, then torque off")
+        if not rate.kept:
+            out(f"  ⚠ over the whole run: {rate.words()}")
+    elif status == "ok" and not rate.kept:  # not ok, not a fault: exit status 0 (issue 12)
         out(f"⚠ run: did not keep its rate, {ran}: {rate.words()}")
     else:
         out(

@@ -5,7 +5,9 @@ controller sees the measured period), but its figures are not those of the confi
 so it must not end with ``ok``.  The rule (issue 12): the run did not keep its rate when its
 achieved mean rate is below :data:`MIN_RATE_FRACTION` of the configured rate, or when more
 than :data:`MAX_OVERRUN_FRACTION` of its ticks overran their deadline.  The exit status stays
-0; stopping such a run is a later decision.
+0.  While the run goes on, :mod:`robot_runtime.ratewatch` watches the rate over the last second
+(``rate_low``, ``rate_ok``) and stops a run that stays below its floor (``rate_floor``): this
+verdict is the whole run's, that watch the moment's.
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ from robot_runtime.description import RobotDescription
 from robot_runtime.hardware import HardwareConfig
 from robot_runtime.loop import FT_TIMEOUT_S, SUPPORT_CODES, LoopResult, SensorMount
 from robot_runtime.protection import Protection
+from robot_runtime.ratewatch import RateEvent, RateMonitor
 
 FloatArray = NDArray[np.float64]
 #: Trace columns that hold wall-clock measurements: left out of ``trace_sha256``.
@@ -235,11 +236,14 @@ def run_sim_session(
     progress: Callable[[float], None] | None = None,
     wrap_body: Callable[[Any], Any] | None = None,
     on_tick: Callable[[FloatArray], None] | None = None,
+    rate: RateMonitor | None = None,
+    on_rate: Callable[[float, RateEvent], None] | None = None,
 ) -> LoopResult:
     """Build the robot on a body backend (found by name) and run the closed loop.
 
     ``wrap_body`` may wrap the backend's body (a recorder that sees every read and write);
-    ``on_tick`` gets each finished trace row (telemetry, recording).
+    ``on_tick`` gets each finished trace row (telemetry, recording); ``rate`` watches the
+    achieved rate of a real-time run, its events to ``on_rate`` (:func:`run_closed_loop`).
 
     ``operator`` is the backend's operator profile; ``options`` its options object (default:
     built from ``physics_dt_s`` and ``seed``).  The composition used by ``robot-runtime sim``,
@@ -271,6 +275,8 @@ def run_sim_session(
         progress=progress,
         on_tick=on_tick,
         protection=Protection.from_description(description),
+        rate=rate,
+        on_rate=on_rate,
     )
 
 

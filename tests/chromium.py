@@ -396,18 +396,53 @@ def find_tesseract() -> str | None:
     return shutil.which("tesseract")
 
 
+#: How much darker than its background a pixel must be to count as text (grey levels 0-255).
+INK_CONTRAST = 40
+#: Blank columns (px of the screenshot) that part two pieces of UI text read separately.
+PIECE_GAP_PX = 12
+#: White margin around each piece given to Tesseract (px of the screenshot).
+PIECE_MARGIN_PX = 4
+
+
 def read_text(rgb: NDArray[np.uint8], executable: str, *, scale: int = 4) -> str:
-    """The text of one line of UI in ``rgb`` (a crop of a screenshot), by Tesseract: the crop
-    is made grey and enlarged ``scale`` times first (the viewer's text is 11-13 px high)."""
-    with Image.fromarray(rgb).convert("L") as grey:
-        big = grey.resize((grey.width * scale, grey.height * scale), Image.Resampling.LANCZOS)
-        buf = io.BytesIO()
-        big.save(buf, format="PNG")
-    done = subprocess.run(
-        [executable, "stdin", "stdout", "--psm", "7"],
-        input=buf.getvalue(),
-        capture_output=True,
-        timeout=60,
-        check=False,
-    )
-    return done.stdout.decode(errors="replace").strip()
+    """The text of one line of UI in ``rgb`` (a crop of a screenshot), by Tesseract.
+
+    The crop is made black wherever it is darker than its background (its median grey) by
+    more than ``INK_CONTRAST`` levels and white elsewhere (the viewer's warnings are light
+    orange: too faint in grey for Tesseract); then each piece of text (ink parted from the
+    next by ``PIECE_GAP_PX`` blank columns: the viewer's menu, its warning, its latency
+    readout) is read on its own, enlarged ``scale`` times (the text is 11-13 px high), and the
+    pieces are joined by a space.  Read as one line, a piece's first digit was doubled
+    ("14.2 s latency" read as 114.2 after the warning)."""
+    grey_px = np.asarray(Image.fromarray(rgb).convert("L"), dtype=np.int16)
+    ink = grey_px < int(np.median(grey_px)) - INK_CONTRAST
+    cols = np.flatnonzero(ink.any(axis=0))
+    pieces: list[tuple[int, int]] = []
+    for c in cols:
+        if pieces and c - pieces[-1][1] <= PIECE_GAP_PX:
+            pieces[-1] = (pieces[-1][0], int(c))
+        else:
+            pieces.append((int(c), int(c)))
+    words = []
+    for a, b in pieces:
+        piece = ink[:, a : b + 1]
+        h, w = piece.shape
+        canvas = np.full((h + 2 * PIECE_MARGIN_PX, w + 2 * PIECE_MARGIN_PX), 255, np.uint8)
+        canvas[PIECE_MARGIN_PX : PIECE_MARGIN_PX + h, PIECE_MARGIN_PX : PIECE_MARGIN_PX + w] = (
+            np.where(piece, 0, 255)
+        )
+        with Image.fromarray(canvas) as im:
+            big = im.resize((im.width * scale, im.height * scale), Image.Resampling.LANCZOS)
+            buf = io.BytesIO()
+            big.save(buf, format="PNG")
+        done = subprocess.run(
+            [executable, "stdin", "stdout", "--psm", "7"],
+            input=buf.getvalue(),
+            capture_output=True,
+            timeout=60,
+            check=False,
+        )
+        word = done.stdout.decode(errors="replace").strip()
+        if word:
+            words.append(word)
+    return " ".join(words)

@@ -17,6 +17,7 @@ import os
 import re
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -100,6 +101,8 @@ def running(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Running]
         relax_action=kw.get("relax_action", "torque_off"),
         rearm_ramp_s=0.3,
         stall_grace=kw.get("stall_grace", True),
+        compliant_gain=kw.get("compliant_gain", 0.3),
+        torque_off_after_ms=kw.get("torque_off_after_ms", 0.0),
     )
     description = load_description("small14")
     scenario = load_scenario("stand")
@@ -301,9 +304,13 @@ def test_without_stall_grace_a_long_stall_holds(running: Running) -> None:
                 break
             _stall_the_interpreter(0.3)
             time.sleep(0.1)
-        # the body's loop usually runs before the brain's queued command is read: a hold
-        wait_for(lambda: r.node.wd.mode in ("hold", "relaxed"), 2.0, "the hold")
+        # the body's loop usually runs before the brain's queued command is read: a hold,
+        # which the same brain's fresh commands then resume by itself (through the ramp)
+        wait_for(lambda: "watchdog_hold" in r.node.events.names(), 2.0, "the hold")
         assert "body_stalled" in r.node.events.names()
+        wait_for(lambda: r.node.wd.mode == "active", 3.0, "the resume")
+        assert r.node.wd.hold_resumes >= 1 and "hold_resumed" in r.node.events.names()
+        assert "relaxed" not in r.node.events.names()
 
 
 def _valid(goal: np.ndarray, seq: int) -> bytes:
@@ -458,6 +465,153 @@ def test_fuzz_service_keys_refused_and_counted(running: Running) -> None:
         assert node.wd.mode == "active" and r.thread.is_alive()
         _assert_targets_never_moved(r, q0)
         assert node.counters.rx_bad >= len(SERVICES) * len(fuzz)
+
+
+# 250 ms (the default): a stall of this process's threads must not be the silence tested
+@pytest.mark.parametrize(
+    "running", [{"cmd_timeout_ms": 250.0, "relax_after_ms": 1500.0}], indirect=True
+)
+def test_a_short_silence_holds_then_resumes_by_itself_through_the_ramp(running: Running) -> None:
+    r = running
+    q0 = latest(r).position_rad.copy()
+    with FakeBrain(r.endpoint, r.keys, q0) as brain:
+        enable_active(r, brain)
+        brain.paused.set()
+        wait_for(lambda: r.node.wd.mode == "hold", 2.0, "the hold")
+        time.sleep(0.2)
+        r.states.drain()
+        brain.paused.clear()  # the same brain, its commands answering the newest STATE
+        wait_for(lambda: "hold_resumed" in r.node.events.names(), 2.0, "the resume")
+        wait_for(lambda: r.node.wd.mode == "active", 3.0, "active again")
+        resumed = r.event("hold_resumed")
+        assert resumed["mode"] == "rearm" and "ms hold" in resumed["reason"]
+        assert r.node.wd.hold_resumes == 1 and r.node.wd.relaxes == 0
+        status = r.node.status()
+        assert status["counters"]["hold_resumes"] == 1
+        names = r.node.events.names()
+        assert names.index("watchdog_hold") < names.index("hold_resumed") < len(names)
+        assert "rearmed" in names[names.index("hold_resumed") :]
+
+
+@pytest.mark.parametrize("running", [{"cmd_timeout_ms": 250.0}], indirect=True)
+def test_the_resume_ramps_from_the_measured_pose_with_no_jump(running: Running) -> None:
+    r = running
+    q0 = latest(r).position_rad.copy()
+    goal = q0.copy()
+    goal[list(ELBOWS)] -= 0.3  # somewhere else: the ramp must go there smoothly
+    with FakeBrain(r.endpoint, r.keys, goal) as brain:
+        enable_active(r, brain)
+        brain.paused.set()
+        wait_for(lambda: r.node.wd.mode == "hold", 2.0, "the hold")
+        r.states.drain()
+        brain.paused.clear()
+        wait_for(lambda: r.node.wd.mode == "active", 3.0, "active again")
+        time.sleep(0.05)
+        seen = decode_states(r.states)
+    armed = [(h, s) for h, s in seen if s.mode in ("rearm", "active")]
+    assert armed and armed[0][1].mode == "rearm"
+    _h0, s0 = armed[0]
+    # the first goal after the resume is the measured position: no jump
+    np.testing.assert_allclose(s0.sent_rad, s0.position_rad, atol=VMAX * DT + 1e-9)
+    for (ha, sa), (hb, sb) in itertools.pairwise(armed):
+        gap = (hb.seq - ha.seq) & 0xFFFFFFFF
+        assert np.all(np.abs(sb.sent_rad - sa.sent_rad) <= VMAX * DT * gap + 1e-9)
+
+
+@pytest.mark.parametrize(
+    "running",
+    [{"cmd_timeout_ms": 250.0, "relax_after_ms": 300.0, "relax_action": "compliant"}],
+    indirect=True,
+)
+def test_the_compliant_relax_keeps_the_robot_standing_at_reduced_stiffness(
+    running: Running,
+) -> None:
+    r = running
+    q0 = latest(r).position_rad.copy()
+    with FakeBrain(r.endpoint, r.keys, q0) as brain:
+        enable_active(r, brain)
+        brain.paused.set()
+        wait_for(lambda: r.node.wd.mode == "relaxed", 3.0, "relaxed")
+        hold = r.node._hold.copy()
+        relaxed = r.event("relaxed")
+        assert "relax_action compliant" in relaxed["reason"] and "0.3 of" in relaxed["reason"]
+        time.sleep(1.5)  # relaxed for a while: the robot stands
+        r.states.drain()
+        wait_for(lambda: r.states.received > 0, 2.0, "STATE")
+        time.sleep(0.1)
+        states = [s for _, s in decode_states(r.states)]
+        brain.paused.clear()  # fresh commands after the relax: nothing resumes
+        time.sleep(0.3)
+        assert r.node.wd.mode == "relaxed" and r.node.wd.hold_resumes == 0
+    assert states
+    for st in states:
+        assert st.mode == "relaxed" and st.lifecycle == "active"  # torque stays on
+        assert st.truth is not None and st.truth.fell is None
+        # the goal is measured + g (hold - measured): a spring of g * kp towards the hold
+        want = st.position_rad + 0.3 * (hold - st.position_rad)
+        np.testing.assert_allclose(st.sent_rad, want, atol=VMAX * DT + 1e-6)
+    assert np.max(np.abs(states[-1].position_rad - hold)) < 0.2
+
+
+@pytest.mark.parametrize(
+    "running",
+    [
+        {
+            "cmd_timeout_ms": 250.0,
+            "relax_after_ms": 200.0,
+            "relax_action": "compliant",
+            "torque_off_after_ms": 600.0,
+        }
+    ],
+    indirect=True,
+)
+def test_torque_off_after_ms_turns_a_compliant_relax_off(running: Running) -> None:
+    r = running
+    q0 = latest(r).position_rad.copy()
+    with FakeBrain(r.endpoint, r.keys, q0) as brain:
+        enable_active(r, brain)
+        brain.paused.set()
+        wait_for(lambda: r.node.wd.mode == "inactive", 3.0, "torque off")
+    names = r.node.events.names()
+    assert names.index("watchdog_hold") < names.index("relaxed") < names.index("torque_off_timeout")
+    hold, off = r.event("watchdog_hold"), r.event("torque_off_timeout")
+    assert 0.6 - 0.002 <= off["wall_time"] - hold["wall_time"] <= 0.6 + 3 * DT + SLACK_S
+    time.sleep(0.05)
+    assert latest(r).lifecycle == "inactive"
+    assert r.node.status()["counters"]["torque_off_timeouts"] == 1
+
+
+@pytest.mark.parametrize("running", [{"cmd_timeout_ms": 1000.0}], indirect=True)
+def test_a_call_past_its_deadline_is_not_executed_and_says_so(running: Running) -> None:
+    r = running
+    # the caller's deadline on the body's clock (one host: the same monotonic clock) passed
+    ok, words = r.client.call("estop", timeout_s=5.0, deadline_s=time.monotonic() - 0.5)
+    assert not ok and "late" in words and "not executed" in words, words
+    assert r.node.wd.mode == "inactive" and r.node.wd.estop_reason is None
+    late = r.event("service_late")
+    assert "estop" in late["reason"] and "past its deadline" in late["reason"]
+    assert r.node.status()["counters"]["svc_late"] == 1
+    # a deadline still ahead: done
+    ok, words = r.client.call("estop", timeout_s=5.0, deadline_s=time.monotonic() + 2.0)
+    assert ok and r.node.wd.mode == "estop", words
+    assert r.call("clear_estop")[0]
+    # an old caller (REQUEST version 1: no deadline) is still served
+    v1 = bytearray(m.encode_request(""))
+    v1 = bytearray(v1[: m.HEADER_SIZE + 4])  # version 1: no deadline fields, no text
+    magic, schema, _v, flags, count, seq, stamp = m.HEADER.unpack_from(v1, 0)
+    m.HEADER.pack_into(v1, 0, magic, schema, 1, flags, count, seq, stamp)
+    replies = list(r.client.session.get(r.keys.service("status"), payload=bytes(v1), timeout=5))
+    assert replies and replies[0].ok is not None
+    _h, ok, text = m.decode_ack(replies[0].ok.payload.to_bytes())
+    assert ok and json.loads(text)["mode"] == "inactive"
+    # a budget that is not a number of ms: one clear refusal, nothing done
+    bad = bytearray(m.encode_request("", ttl_ms=100.0))
+    struct.pack_into("<d", bad, m.HEADER_SIZE + 4 + 8, -3.0)
+    replies = list(r.client.session.get(r.keys.service("estop"), payload=bytes(bad), timeout=5))
+    assert replies and replies[0].ok is not None
+    _h, ok, text = m.decode_ack(replies[0].ok.payload.to_bytes())
+    assert not ok and "malformed estop request" in text and "ttl_ms" in text, text
+    assert r.node.wd.mode == "inactive"
 
 
 # Not a watchdog test: a generous timeout keeps a stall of this process's threads (node, fake

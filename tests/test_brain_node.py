@@ -97,7 +97,8 @@ class FakeBody:
     ``script`` changes its behaviour: ``refuse`` (enable refused), ``self_enable`` (becomes
     active after 0.3 s by itself), ``hold_after`` (s after enable), ``hang_after`` (stops
     publishing, presence stays), ``vanish_after`` (closes its session), ``garbage`` (bad
-    payloads around every third STATE while active).
+    payloads around every third STATE while active), ``pause_after`` (stops everything for
+    ``pause_s``, once, then goes on as if nothing happened: a short outage).
     """
 
     endpoint: str
@@ -110,6 +111,7 @@ class FakeBody:
     hold_seq: int | None = None
     stopped_s: float | None = None
     seq: int = 0
+    paused: bool = False
 
     def __post_init__(self) -> None:
         keys = Keys(self.prefix)
@@ -181,6 +183,12 @@ class FakeBody:
             if isinstance(hold, float) and since > hold and self.mode == "active":
                 self.mode = "hold"
                 self.hold_seq = self.seq + 1
+            pause = self.script.get("pause_after")
+            if isinstance(pause, float) and since > pause and not self.paused:
+                self.paused = True
+                self.stopped_s = time.monotonic()
+                self.stop.wait(float(self.script.get("pause_s", 0.5)))
+                next_s = time.monotonic()
             for what in ("hang_after", "vanish_after"):
                 after = self.script.get(what)
                 if isinstance(after, float) and since > after:
@@ -329,14 +337,20 @@ def test_a_body_that_holds_is_reported_and_no_longer_commanded(
 ) -> None:
     fake = _fake(q0, hold_after=0.4)
     try:
-        out = _brain(small14, params, fake.endpoint, duration_s=3.0)
+        out = _brain(small14, params, fake.endpoint, duration_s=4.0)
     finally:
         fake.close()
     fault = out.result.fault
     assert fault is not None and "mode hold" in fault and "fake watchdog" in fault, fault
     assert fake.hold_seq is not None
-    # no command answered a STATE that said hold
-    assert max(s for _, s, _ in fake.commands) < fake.hold_seq
+    # the brain commands on through the hold for ride_through_s (so that a watchdog hold can
+    # resume), then no command answers a STATE that said hold
+    ride = BrainSettings().ride_through_s
+    after = [s for _, s, _ in fake.commands if s >= fake.hold_seq]
+    assert after, "the brain stopped commanding at once: a short hold could never resume"
+    assert max(after) - fake.hold_seq <= round(ride / DT) + 40, (max(after), fake.hold_seq)
+    assert out.stats.body_holds == 1 and out.stats.body_resumed == 0
+    assert any(e[1] == "body_hold" for e in out.result.events)
     # the body's own safe state is not escalated to an e-stop
     assert fake.mode == "hold"
     assert any(e[1] == "estop_not_sent" for e in out.result.events)
@@ -363,12 +377,48 @@ def test_a_hung_body_is_reported_after_the_state_timeout(
     assert fake.stopped_s is not None and reports
     assert "no valid STATE" in reports[0][1]
     latency = reports[0][0] - fake.stopped_s
-    # within the default state timeout plus a loaded machine, never before the hang (a stall of
-    # the machine just before it may make the report come sooner than the timeout after it)
+    # the brain stops commanding at the state timeout, waits ride_through_s for STATE, then
+    # reports: never before the hang (a stall of the machine just before it may make the
+    # report come sooner than the timeout after it)
     limit_s = BrainSettings().state_timeout_s
-    assert 0.0 <= latency < limit_s + 0.25, latency
+    ride_s = BrainSettings().ride_through_s
+    assert 0.0 <= latency < limit_s + ride_s + 0.25, latency
     assert f"(limit {limit_s * 1e3:.0f} ms)" in reports[0][1]
     assert last_cmd <= fake.stopped_s + 0.02
+    names = [e[1] for e in out.result.events]
+    assert "state_timeout" in names and "state_resumed" not in names
+    # a body that misses STATE is never e-stopped by the brain: its watchdog holds
+    assert "estop_not_sent" in names and "estop_not_delivered" not in names
+    assert fake.mode != "estop"
+    assert out.stats.outages == 1 and out.stats.outages_resumed == 0
+
+
+def test_a_short_outage_of_the_body_is_ridden_through_without_an_estop(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    fake = _fake(q0, pause_after=0.4, pause_s=0.6)
+    try:
+        out = _brain(
+            small14,
+            params,
+            fake.endpoint,
+            duration_s=2.0,
+            state_timeout_s=BrainSettings().state_timeout_s,
+        )
+    finally:
+        fake.close()
+    assert fake.paused and fake.stopped_s is not None
+    names = [e[1] for e in out.result.events]
+    # the brain stopped commanding at its state timeout, then took the body back: no loss
+    assert out.result.fault is None, (out.result.fault, out.result.events)
+    assert names.count("state_timeout") == 1 and names.count("state_resumed") == 1, names
+    assert out.stats.outages == 1 and out.stats.outages_resumed == 1
+    assert "estop" not in names and fake.mode == "inactive"  # disabled at the end of the run
+    # nothing was sent while the body was silent (past the state timeout)
+    silent = [w for w, _, _ in fake.commands if fake.stopped_s + 0.35 < w < fake.stopped_s + 0.6]
+    assert not silent, silent
+    # the run went on after the outage
+    assert max(w for w, _, _ in fake.commands) > fake.stopped_s + 0.9
 
 
 def test_a_vanished_body_is_reported_at_once(
@@ -386,7 +436,9 @@ def test_a_vanished_body_is_reported_at_once(
     assert out.stats.last_command_s < out.stats.body_lost_s
     latency = reports[0][0] - fake.stopped_s
     assert latency < 0.2, (latency, reports)
-    assert any(e[1] == "estop_not_delivered" for e in out.result.events)
+    # a lost body is not e-stopped (nor asked to): its own watchdog acts
+    names = [e[1] for e in out.result.events]
+    assert "estop_not_sent" in names and "estop_not_delivered" not in names
 
 
 def test_without_enable_the_brain_waits_for_someone_else(

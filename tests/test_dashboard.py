@@ -346,6 +346,48 @@ def sim_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"path": path, "result": result, "rc": rc, "att": att, "text": text, "dir": out}
 
 
+def test_live_viewer_gets_one_entity_per_view_and_the_servos_reduced(tmp_path: Path) -> None:
+    """A live viewer gets only what its views show, one time-series entity per view (each is
+    one chunk per batch: a software-rendered viewer ingests a few per frame), with the servos'
+    temperature and load as hottest / most loaded and median joint; a recording gets all."""
+    from robot_runtime.dashboard.logger import reduce_joints, sagittal_layout
+
+    path = tmp_path / "live.rrd"
+    rows = _synthetic_rows(200, 0.01)
+    c = {n: i for i, n in enumerate(COLUMNS)}
+    hot = c[f"temp_{DESC.joint_names[3]}"]
+    rows[:, hot] = 61.5  # one hot servo among 30 degC ones
+    rows[:, c[f"load_{DESC.joint_names[5]}"]] = -0.7  # one pushing hard, the other way
+    rec = rr.RecordingStream("test_dashboard")
+    layout = sagittal_layout(scene.SceneGeometry(DESC).sagittal_bounds())
+    blueprint = default_blueprint(layout, 20.0)
+    rec.set_sinks(rr.FileSink(str(path)), default_blueprint=blueprint)
+    TelemetryLogger(COLUMNS, DESC, rec, live=True).log_rows(rows)
+    rec.flush()
+    rec.disconnect()
+    counts, _, sample = _rows_by_entity(path)
+    series = {e for e in counts if e.startswith("/series/") and counts[e] > 1}
+    shown = {
+        "/" + q.lstrip("+ /")
+        for cell in _blueprint_values(path)["ViewContents:query"]
+        for q in cell
+        if q.lstrip("+ /").startswith("series/")
+    }
+    assert series <= shown, sorted(series - shown)  # nothing logged that no view shows
+    assert len(series) == 12, sorted(series)  # one per time-series view
+    temp = sample["/series/servo/temp"].column("Scalars:scalars")[0].as_py()
+    load = sample["/series/servo/load"].column("Scalars:scalars")[0].as_py()
+    assert temp == pytest.approx([61.5, 30.0]) and load == pytest.approx([0.7, 0.1])
+    tip = sample["/series/tip_x"].column("Scalars:scalars")[0].as_py()
+    assert len(tip) == 4 and tip[3] == pytest.approx(rows[0, c["rs_x"]])  # the shoulder joined
+    # NaN where no joint reports, the median over those that do
+    data = np.array([[np.nan, np.nan, np.nan], [1.0, np.nan, -3.0]])
+    out = reduce_joints(data, "max_abs")
+    assert np.isnan(out[0]).all() and out[1] == pytest.approx([3.0, 2.0])
+    with pytest.raises(ValueError, match="one of max, max_abs"):
+        reduce_joints(data, "mean")
+
+
 def test_sim_dashboard_rrd_has_every_tick(sim_run: dict[str, Any]) -> None:
     path, result, att = sim_run["path"], sim_run["result"], sim_run["att"]
     ticks = len(result.trace)

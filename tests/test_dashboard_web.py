@@ -199,8 +199,10 @@ def time_axis_text(rgb: NDArray[np.uint8], tesseract: str, plot: str = "tip x") 
 
 
 def in_seconds(axis: str) -> bool:
-    """Whether OCR'd time axis labels are rerun's durations (``+10s``), not ticks (``#100``)."""
-    seconds = re.findall(r"\+\s?[\dOo]+(?:\.\d+)?\s?s", axis)
+    """Whether OCR'd time axis labels are rerun's durations (``+10s``), not ticks (``#100``).
+    A label read on its own may come back with its ``s`` as a ``5`` (``+10s`` as ``+105``): a
+    tick label has no ``+``, so that still tells the two apart."""
+    seconds = re.findall(r"\+\s?[\dOo]+(?:\.\d+)?\s?[s5]", axis)
     ticks = re.findall(r"#\s?\d{3,}", axis)
     return bool(seconds) and not ticks
 
@@ -319,11 +321,11 @@ def _chromium_or_skip() -> str:
     pytest.skip(msg)
 
 
-@pytest.mark.slow
-def test_web_dashboard_shows_the_robot_and_the_plots(tmp_path: Path) -> None:
-    exe = _chromium_or_skip()
-    tesseract = _tesseract_or_skip()
-    cmd = [
+def sim_web_command(duration_s: float, out: Path) -> list[str]:
+    """A real-time ``push_forward`` sim with the web dashboard, as a user runs it, for
+    ``duration_s`` s of body time, writing to ``out`` (also run by
+    ``bench/dashboard_latency.py``)."""
+    return [
         sys.executable,
         "-m",
         "robot_runtime",
@@ -333,14 +335,21 @@ def test_web_dashboard_shows_the_robot_and_the_plots(tmp_path: Path) -> None:
         "--realtime",
         "--dashboard",
         "web",
-        # longer than the scenario's 16 s: the web viewer ends with the run, and must outlive
-        # the wait for a rendered screenshot; the run is stopped once the check is done
         "--duration",
-        str(RUN_S),
+        f"{duration_s:g}",
         "--out",
-        str(tmp_path / "out"),
+        str(out),
         "--no-plots",
     ]
+
+
+@pytest.mark.slow
+def test_web_dashboard_shows_the_robot_and_the_plots(tmp_path: Path) -> None:
+    exe = _chromium_or_skip()
+    tesseract = _tesseract_or_skip()
+    # longer than the scenario's 16 s: the web viewer ends with the run, and must outlive the
+    # wait for a rendered screenshot; the run is stopped once the check is done
+    cmd = sim_web_command(RUN_S, tmp_path / "out")
     t0 = time.monotonic()
     proc = subprocess.Popen(
         cmd,
@@ -442,11 +451,16 @@ def test_pixel_check_rejects_an_empty_viewer_and_accepts_drawn_data() -> None:
     assert len(failures(measure(legend))) == 3 + len(MUST_PLOT)
 
 
-def _text_image(text: str, width: int = 530, height: int = TOP_PX) -> NDArray[np.uint8]:
+def _text_image(
+    text: str,
+    width: int = 530,
+    height: int = TOP_PX,
+    ink: tuple[int, int, int] = (90, 90, 90),
+) -> NDArray[np.uint8]:
     from PIL import Image, ImageDraw, ImageFont
 
     im = Image.new("RGB", (width, height), (255, 255, 255))
-    ImageDraw.Draw(im).text((8, 10), text, fill=(90, 90, 90), font=ImageFont.load_default(13))
+    ImageDraw.Draw(im).text((8, 10), text, fill=ink, font=ImageFont.load_default(13))
     return np.asarray(im, dtype=np.uint8)
 
 
@@ -475,9 +489,16 @@ def test_latency_time_axis_and_sagittal_checks_read_what_they_claim() -> None:
     assert reads_top_bar(text), text
     text = read_text(_text_image("Software rasterizer"), exe)
     assert latency_s(text) is None and reads_top_bar(text), text
+    # the viewer's warning colour (light orange on white: faint once grey)
+    bar = _text_image("Software rasterizer", ink=(240, 160, 70)).copy()
+    bar[:, 160:] = _text_image("14.2 s latency")[:, : bar.shape[1] - 160]
+    bar[:, 150] = 223  # the viewer's rule between the two
+    text = read_text(bar, exe)
+    assert latency_s(text) == pytest.approx(14.2) and reads_top_bar(text), text
     assert not reads_top_bar(read_text(_text_image("Q Search commands"), exe))
     axis = read_text(_text_image("+0s        +5s        +10s        +15s", 580, 24), exe)
     assert in_seconds(axis), axis
     ticks = read_text(_text_image("#0        #100        #200", 580, 24), exe)
     assert not in_seconds(ticks), ticks
+    assert in_seconds("+105 |") and not in_seconds("#100 #105")  # the misread above
     assert in_seconds("#08 +10s") and in_seconds("+0Os") and not in_seconds("#0 #100 ee OS")

@@ -271,7 +271,10 @@ def test_a_run_that_does_not_keep_its_rate_warns_instead_of_ok(
         add_run_arguments(parser)
         return parser.parse_args(
             ["--hardware", emu.hardware, "--emulated", str(emu.ports), "--yes",
-             "--no-listen", "--duration", "2", "--out", str(out)]
+             "--no-listen", "--duration", "2", "--out", str(out),
+             # the verdict at the end is the subject: no floor stop (at about 0.45 of the
+             # rate, a loaded machine could take this run under the emulators' 0.2 floor)
+             "--rate-floor", "0"]
         )  # fmt: skip
 
     with emulated_robot(tmp_path) as emulated:

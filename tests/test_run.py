@@ -536,6 +536,7 @@ def _run_with(
     capsys: pytest.CaptureFixture[str],
     spec: str | None,
     duration_s: float = 6.0,
+    extra: tuple[str, ...] = (),
 ) -> Ran:
     """``run --yes --record`` on ``emu``; an operator pushes the bar forward (0.4 N) from 0.2 s
     of control, and the fault ``spec`` is injected into the emulator at :data:`FAULT_AT_S`
@@ -572,7 +573,7 @@ def _run_with(
     out = tmp_path / "out"
     rec_path = tmp_path / "run.rrlog"
     rc = run_operator(
-        _args(emu, out, "--yes", "--duration", str(duration_s), "--record", str(rec_path))
+        _args(emu, out, "--yes", "--duration", str(duration_s), "--record", str(rec_path), *extra)
     )
     text = capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
@@ -655,7 +656,13 @@ def test_one_percent_corrupted_packets_through_the_run_are_survived(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     with emulated_robot(tmp_path, hardware) as emu:
-        ran = _run_with(emu, tmp_path, monkeypatch, capsys, "crc:1%", duration_s=4.0)
+        # the retries survive the corruption; the rate they cost on the emulators (60 ms
+        # timeouts: 0.25-0.35 of 200 Hz, docs/drivers.md) is the rate watch's to report, and
+        # its floor stop is tested in tests/test_ratewatch.py: no floor here
+        ran = _run_with(
+            emu, tmp_path, monkeypatch, capsys, "crc:1%", duration_s=4.0,
+            extra=("--rate-floor", "0"),
+        )  # fmt: skip
         torque = emu.torque_on()
     assert ran.rc == EXIT_OK, ran.text
     assert ran.summary["status"] == "ok" and ran.summary["fault"] is None

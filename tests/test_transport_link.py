@@ -97,7 +97,7 @@ def test_defaults_turn_scouting_off_and_use_only_the_given_endpoints() -> None:
     config = build_config(LinkSettings(listen=("tcp/127.0.0.1:7000",)))
     assert get(config, "scouting/multicast/enabled") is False
     assert get(config, "scouting/gossip/enabled") is False
-    assert get(config, "listen/endpoints") == ["tcp/127.0.0.1:7000"]
+    assert get(config, "listen/endpoints") == ["tcp/127.0.0.1:7000", "udp/127.0.0.1:7000"]
     assert get(config, "connect/endpoints") == []
     assert get(config, "mode") == "peer"
 
@@ -113,7 +113,7 @@ def test_a_file_keeps_its_endpoints_unless_told_but_never_its_scouting(tmp_path:
     assert get(config, "scouting/multicast/enabled") is False
     assert get(config, "scouting/gossip/enabled") is False
     config = build_config(LinkSettings(listen=("tcp/127.0.0.1:7002",), config_file=f))
-    assert get(config, "listen/endpoints") == ["tcp/127.0.0.1:7002"]
+    assert get(config, "listen/endpoints") == ["tcp/127.0.0.1:7002", "udp/127.0.0.1:7002"]
 
 
 def test_connect_endpoints_of_a_file_get_the_connect_timeout(tmp_path: Path) -> None:

@@ -104,8 +104,10 @@ def _same_array(a: Any, b: Any, dtype: type = np.float64) -> bool:
     return bool(b.dtype == dtype and a.shape == b.shape and a.tobytes() == b.tobytes())
 
 
-def _check_header(h: m.Header, schema: int, flags: int, count: int, seq: int, stamp: float) -> None:
-    assert (h.schema, h.version, h.flags, h.count, h.seq) == (schema, 1, flags, count, seq)
+def _check_header(
+    h: m.Header, schema: int, flags: int, count: int, seq: int, stamp: float, version: int = 1
+) -> None:
+    assert (h.schema, h.version, h.flags, h.count, h.seq) == (schema, version, flags, count, seq)
     assert _bits(h.stamp) == _bits(stamp)
 
 
@@ -383,8 +385,49 @@ def test_ack_round_trip(ok: bool, text: str, seq: int, stamp: float) -> None:
 @given(_utf8_text(m.MAX_TEXT), u32, any_f64)
 def test_request_round_trip(text: str, seq: int, stamp: float) -> None:
     h, got = m.decode_request(m.encode_request(text, seq, stamp))
-    _check_header(h, m.REQUEST, 0, len(text.encode("utf-8")), seq, stamp)
+    _check_header(h, m.REQUEST, 0, len(text.encode("utf-8")), seq, stamp, m.REQUEST_VERSION)
     assert got == text
+
+
+def test_request_carries_its_deadline_and_version_1_still_reads() -> None:
+    buf = m.encode_request('{"samples": 3}', 7, 1.5, deadline_s=123.25, ttl_ms=300.0)
+    req = m.decode_call(buf)
+    assert req.header.version == 2 and req.text == '{"samples": 3}'
+    assert (req.deadline_s, req.ttl_ms) == (123.25, 300.0)
+    # late past either: the body's deadline, or its receipt plus the budget
+    assert req.late_by_s(123.0, 122.9) < 0.0
+    assert req.late_by_s(123.5, 123.4) == pytest.approx(0.25)
+    assert req.late_by_s(123.0, 122.0) == pytest.approx(0.7)
+    none = m.decode_call(m.encode_request("", 1, 0.0))
+    assert math.isnan(none.deadline_s) and math.isnan(none.ttl_ms)
+    assert math.isnan(none.late_by_s(1e9, 0.0))  # never late
+    # an older caller's version 1 REQUEST: no deadline, never late
+    v1 = bytearray(m.HEADER_SIZE + 4 + 2)
+    m.HEADER.pack_into(v1, 0, m.MAGIC, m.REQUEST, 1, 0, 2, 3, 0.5)
+    v1[m.HEADER_SIZE] = 1
+    v1[m.HEADER_SIZE + 4 :] = b"{}"
+    old = m.decode_call(bytes(v1))
+    assert old.header.version == 1 and old.text == "{}" and math.isnan(old.deadline_s)
+
+
+@pytest.mark.parametrize(
+    ("deadline_s", "ttl_ms", "field"),
+    [
+        (math.inf, math.nan, "deadline_s"),
+        (-math.inf, math.nan, "deadline_s"),
+        (math.nan, 0.0, "ttl_ms"),
+        (math.nan, -5.0, "ttl_ms"),
+        (math.nan, math.inf, "ttl_ms"),
+        (math.nan, 1e9, "ttl_ms"),
+    ],
+)
+def test_a_bad_deadline_is_one_clear_error(deadline_s: float, ttl_ms: float, field: str) -> None:
+    with pytest.raises(MessageError, match=field):
+        m.encode_request("", deadline_s=deadline_s, ttl_ms=ttl_ms)
+    good = bytearray(m.encode_request(""))
+    struct.pack_into("<dd", good, m.HEADER_SIZE + 4, deadline_s, ttl_ms)
+    with pytest.raises(MessageError, match=field):
+        m.decode_call(bytes(good))
 
 
 def test_text_of_exactly_max_text_bytes_is_kept() -> None:
@@ -487,8 +530,10 @@ def test_wrong_magic_version_and_schema(
     for magic in (b"RS", b"rr", b"\x00\x00", b"\xff\xff"):
         _rejects(decode, magic + valid[2:], "magic")
         _rejects(m.peek_header, magic + valid[2:], "magic")
-    for version in (0, 2, 255):
-        _rejects(decode, _set(valid, 3, "B", version), "version")
+    read = (1, m.REQUEST_VERSION) if name == "request" else (1,)
+    for version in (0, 2, 3, 255):
+        if version not in read:
+            _rejects(decode, _set(valid, 3, "B", version), "version")
     for schema in [0, 7, 255, *m.SCHEMA_NAMES]:
         if schema != SCHEMA_OF[name]:
             _rejects(decode, _set(valid, 2, "B", schema), "expected")

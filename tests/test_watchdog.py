@@ -49,6 +49,12 @@ def _active(wd: Watchdog, t0: float = 0.0) -> float:
         ("relax_action", "sleep"),
         ("cmd_timeout_ms", "100"),
         ("stall_grace", "yes"),
+        ("hold_resume", 1),
+        ("compliant_gain", 0.0),
+        ("compliant_gain", 1.5),
+        ("compliant_gain", "0.3"),
+        ("torque_off_after_ms", -1.0),
+        ("torque_off_after_ms", 500.0),  # not after relax_after_ms (1000)
     ],
 )
 def test_config_names_the_bad_field(field: str, value: object) -> None:
@@ -202,7 +208,15 @@ def test_rearm_without_commands_holds_after_timeout() -> None:
     assert _events(wd.step(TIMEOUT_S + 1e-6)) == ["watchdog_hold"]
 
 
-@pytest.mark.parametrize("action", ["torque_off", "relax"])
+def test_the_default_ladder_is_stop_not_limp() -> None:
+    cfg = WatchdogConfig()
+    assert cfg.relax_action == "compliant" and 0.0 < cfg.compliant_gain < 1.0
+    assert cfg.torque_off_after_ms > cfg.relax_after_ms > cfg.cmd_timeout_ms
+    assert cfg.hold_resume
+    assert WatchdogConfig(torque_off_after_ms=0.0).torque_off_after_ms == 0.0  # never
+
+
+@pytest.mark.parametrize("action", ["compliant", "torque_off", "relax"])
 def test_relax_after_relax_after_ms(action: str) -> None:
     wd = _wd(relax_action=action)
     t = _active(wd)
@@ -216,15 +230,17 @@ def test_relax_after_relax_after_ms(action: str) -> None:
     assert wd.relaxes == 1
 
 
-def test_hold_never_resumes_by_itself() -> None:
-    wd = _wd()
+def test_hold_never_resumes_on_stale_commands() -> None:
+    wd = _wd(torque_off_after_ms=0.0)
+    wd.brain(True, 0.0)
+    wd.step(0.0)
     t = _active(wd)
     t += TIMEOUT_S + 0.01
     wd.step(t)
     assert wd.mode == "hold"
-    for k in range(400):  # commands come back, through the relax and beyond
-        now = t + k * 0.005
-        assert not wd.command(now)
+    for k in range(400):  # commands come back, through the relax and beyond, but they
+        now = t + k * 0.005  # answer STATEs from before the hold (or none)
+        assert not wd.command(now, t - 0.02 if k % 2 else math.nan)
         wd.step(now)
         assert wd.mode in ("hold", "relaxed")
     assert wd.mode == "relaxed"
@@ -303,3 +319,112 @@ def test_disable_from_every_driven_mode() -> None:
     assert wd.disable(2.0)[0] and wd.mode == "inactive"
     assert _events(wd.step(2.0)) == ["disabled"]
     assert wd.disable(2.1) == (True, "already disabled")
+
+
+def _held(wd: Watchdog) -> float:
+    """A present brain, active, then silent: the watchdog hold; returns its time."""
+    wd.brain(True, 0.0)
+    wd.step(0.0)
+    t = _active(wd, 0.01)
+    t_hold = t + TIMEOUT_S + 0.001
+    assert "watchdog_hold" in _events(wd.step(t_hold)) and wd.mode == "hold"
+    return t_hold
+
+
+def test_a_watchdog_hold_resumes_on_the_same_brains_fresh_commands() -> None:
+    wd = _wd()
+    t_hold = _held(wd)
+    # a command queued from before the hold (answering an older STATE) resumes nothing
+    assert not wd.command(t_hold + 0.1, t_hold - 0.005)
+    assert wd.mode == "hold"
+    # one answering a STATE sent after the hold began, before relax_after: resume
+    now = t_hold + 0.3
+    assert wd.command(now, t_hold + 0.29)
+    trs = wd.step(now)
+    assert _events(trs) == ["hold_resumed"] and trs[0].mode == "rearm"
+    assert "300 ms hold" in trs[0].reason and wd.hold_resumes == 1
+    # through the re-arm ramp, from 0 (the measured positions) at the resume
+    assert wd.ramp(now) == 0.0
+    assert wd.ramp(now + RAMP_S / 2) == pytest.approx(0.5)
+    k = now
+    while wd.mode != "active":
+        k += 0.005
+        assert wd.command(k, k)
+        wd.step(k)
+        assert k < now + RAMP_S + 0.05
+    assert wd.holds == 1 and wd.relaxes == 0
+
+
+def test_no_resume_after_the_relax_only_enable() -> None:
+    wd = _wd()
+    t_hold = _held(wd)
+    assert _events(wd.step(t_hold + RELAX_S + 1e-6)) == ["relaxed"]
+    now = t_hold + RELAX_S + 0.01
+    assert not wd.command(now, now - 0.001)
+    wd.step(now)
+    assert wd.mode == "relaxed" and wd.hold_resumes == 0
+    assert wd.enable(now + 0.1)[0] and wd.mode == "rearm"
+
+
+def test_a_fresh_command_just_before_relax_after_resumes() -> None:
+    wd = _wd()
+    t_hold = _held(wd)
+    now = t_hold + RELAX_S - 1e-4
+    assert wd.command(now, t_hold + 0.5) and wd.mode == "rearm"
+
+
+@pytest.mark.parametrize("cause", ["presence_flap", "sensor_fault", "brain_lost", "off"])
+def test_holds_that_do_not_resume_by_themselves(cause: str) -> None:
+    wd = _wd(hold_resume=cause != "off")
+    wd.brain(True, 0.0)
+    wd.step(0.0)
+    t = _active(wd, 0.01)
+    if cause == "sensor_fault":
+        wd.sensor_fault(t, "F/T sensor: gone")
+    elif cause == "brain_lost":
+        wd.brain(False, t)
+        wd.brain(True, t + 0.05)  # a brain again: another session
+    else:
+        t += TIMEOUT_S + 0.001
+        wd.step(t)
+        if cause == "presence_flap":
+            wd.brain(False, t + 0.01)
+            wd.brain(True, t + 0.02)
+    wd.step(t + 0.05)
+    assert wd.mode == "hold"
+    for k in range(50):
+        now = t + 0.1 + k * 0.005
+        assert not wd.command(now, now - 0.001)
+        wd.step(now)
+    assert wd.mode == "hold" and wd.hold_resumes == 0
+
+
+def test_a_sensor_fault_during_a_watchdog_hold_forfeits_the_resume() -> None:
+    wd = _wd()
+    t_hold = _held(wd)
+    wd.sensor_fault(t_hold + 0.05, "F/T sensor: gone")
+    assert not wd.command(t_hold + 0.1, t_hold + 0.09)
+    assert wd.mode == "hold"
+
+
+@pytest.mark.parametrize("action", ["compliant", "relax"])
+def test_torque_off_after_ms_from_the_hold(action: str) -> None:
+    wd = _wd(relax_action=action, torque_off_after_ms=3000.0)
+    t_hold = _held(wd)
+    wd.step(t_hold + RELAX_S + 1e-6)
+    assert wd.mode == "relaxed"
+    assert wd.step(t_hold + 3.0 - 1e-6) == []
+    trs = wd.step(t_hold + 3.0 + 1e-6)
+    assert _events(trs) == ["torque_off_timeout"] and wd.mode == "inactive"
+    assert wd.torque_offs == 1 and "3000 ms" in trs[0].reason
+    assert wd.enable(t_hold + 3.5)[0]
+
+
+def test_torque_off_after_ms_zero_never_and_torque_off_action_already_off() -> None:
+    for kw in ({"torque_off_after_ms": 0.0}, {"relax_action": "torque_off"}):
+        wd = _wd(**kw)
+        t_hold = _held(wd)
+        wd.step(t_hold + RELAX_S + 1e-6)
+        for k in range(100):
+            wd.step(t_hold + RELAX_S + 1.0 * k)
+        assert wd.mode == "relaxed" and wd.torque_offs == 0, kw

@@ -20,8 +20,10 @@ LIVE_PLOT_HZ = 20.0
 #: How long rows gather before a live viewer gets them as one chunk per entity (s): a
 #: viewer without a GPU ingests a few chunks per frame; it adds this much to the latency.
 LIVE_BATCH_S = 0.5
-#: The time window of a live viewer's plots (s before the time cursor).
-LIVE_PLOT_WINDOW_S = 20.0
+#: The time window of a live viewer's plots (s before the time cursor): what a frame draws
+#: (10 s: the viewer without a GPU ingested 1.12 and 1.23 of real time, against 1.06 and 0.75
+#: with 20 s, in alternating runs of ``bench/dashboard_latency.py``).
+LIVE_PLOT_WINDOW_S = 10.0
 #: Memory limit of the served or spawned viewer (rerun's syntax).
 DEFAULT_MEMORY_LIMIT = "25%"
 #: HTTP port of the web viewer and port of the viewer's gRPC server.

@@ -396,7 +396,14 @@ def run(
             if o.mode != "save"
             else SAVE_BATCH_S
         )
-        logger = TelemetryLogger(columns, description, rec, visual_hz=visual_hz, plot_hz=plot_hz)
+        logger = TelemetryLogger(
+            columns,
+            description,
+            rec,
+            visual_hz=visual_hz,
+            plot_hz=plot_hz,
+            live=o.mode != "save",
+        )
         box = FifoBox(QUEUE_ROWS)
         hbox = FifoBox(256)
         link = _open_link(o, keys, stop, status, t_start)

@@ -130,24 +130,70 @@ def sagittal_layout(bounds: SagittalBounds) -> SagittalLayout:
     )
 
 
+#: How a live series reduces its columns (one value per row): per joint, the largest value
+#: and the median (``"max"``), or the largest magnitude and the median magnitude
+#: (``"max_abs"``).
+REDUCTIONS = ("max", "max_abs")
+
+
 @dataclass(frozen=True, slots=True)
 class SeriesSpec:
     """One time-series entity: its path, the trace columns it plots (one series each) and
-    their legend names."""
+    their legend names; with ``reduce`` (one of :data:`REDUCTIONS`), two series computed over
+    the columns instead (``names``: theirs)."""
 
     path: str
     columns: tuple[str, ...]
     names: tuple[str, ...]
+    reduce: str | None = None
 
 
-def series_specs(joint_names: tuple[str, ...]) -> tuple[SeriesSpec, ...]:
-    """The scalar entities of the dashboard for a robot with joints ``joint_names``."""
+def series_specs(joint_names: tuple[str, ...], live: bool = False) -> tuple[SeriesSpec, ...]:
+    """The scalar entities of the dashboard for a robot with joints ``joint_names``.
+
+    A recording (``live=False``) gets every series.  A live viewer gets what its views show,
+    one entity per view (each entity is one chunk per batch, and a viewer without a GPU
+    ingests a few chunks per frame; see ``docs/dashboard.md``): the shoulder joins the tip's
+    entity, the servos' temperature and load are the hottest (most loaded) joint and the
+    median of the joints (two lines for fourteen), and the series no view shows (phase, bar
+    moment, ZMP x, servo voltage) are left out.
+    """
 
     def s(path: str, *cols: str) -> SeriesSpec:
         return SeriesSpec(path, cols, cols)
 
     def per_joint(path: str, kind: str) -> SeriesSpec:
         return SeriesSpec(path, tuple(f"{kind}_{j}" for j in joint_names), joint_names)
+
+    if live:
+        return (
+            SeriesSpec(
+                "series/tip_x",
+                ("re_x", "red_x", "tip_true_x", "rs_x"),
+                ("tip", "desired", "true", "shoulder"),
+            ),
+            s("series/w_norm", "w_norm"),
+            s("series/margin", "margin_static", "cop_margin"),
+            s("series/u", "u_a", "u_z", "u_b"),
+            s("series/u_m", "u_m1", "u_m2_forward", "u_m2_backward"),
+            s("series/bar_force", "f_x", "f_z", "push_x", "push_z"),
+            SeriesSpec(
+                "series/servo/temp",
+                tuple(f"temp_{j}" for j in joint_names),
+                ("hottest", "median"),
+                "max",
+            ),
+            SeriesSpec(
+                "series/servo/load",
+                tuple(f"load_{j}" for j in joint_names),
+                ("most loaded |load|", "median |load|"),
+                "max_abs",
+            ),
+            s("series/loop/timing_us", "tick_us", "period_us"),
+            s("series/loop/overruns", "overruns"),
+            s("series/link/rtt_ms", "rtt_ms"),
+            s("series/link/drops", "link_drops"),
+        )
 
     return (
         SeriesSpec("series/tip_x", ("re_x", "red_x", "tip_true_x"), ("tip", "desired", "true")),
@@ -168,6 +214,21 @@ def series_specs(joint_names: tuple[str, ...]) -> tuple[SeriesSpec, ...]:
         s("series/link/rtt_ms", "rtt_ms"),
         s("series/link/drops", "link_drops"),
     )
+
+
+def reduce_joints(data: FloatArray, how: str) -> FloatArray:
+    """``(k, 2)``: per row of ``data`` (k rows, one column per joint), the largest value and
+    the median (``how="max"``), or the largest and the median magnitude (``"max_abs"``),
+    over the joints that report one (NaN where none does)."""
+    if how not in REDUCTIONS:
+        raise ValueError(f"reduce {how!r}: one of {', '.join(REDUCTIONS)}")
+    values = np.abs(data) if how == "max_abs" else data
+    out = np.full((data.shape[0], 2), math.nan)
+    some = np.isfinite(values).any(axis=1)
+    if some.any():
+        out[some, 0] = np.nanmax(values[some], axis=1)
+        out[some, 1] = np.nanmedian(values[some], axis=1)
+    return out
 
 
 #: The marker series of step decisions (u_m1 at the tick a step starts).
@@ -277,6 +338,8 @@ class TelemetryLogger:
         force_scale_m_per_n: length of the force arrow per newton (m/N).
         plot_hz: rate of the time series (Hz of body time; 0 or less: every row).  Step
             decisions are logged whatever the rate.
+        live: log the live viewer's series (:func:`series_specs`: one entity per view,
+            servos reduced to their hottest, most loaded and median joint), not every one.
 
     Rows are copied out of what is passed in; :meth:`log_rows` sends the scalars of a batch of
     rows as columns (one call per entity), which keeps up with thousands of rows per second.
@@ -290,6 +353,7 @@ class TelemetryLogger:
         visual_hz: float = DEFAULT_VISUAL_HZ,
         force_scale_m_per_n: float = DEFAULT_FORCE_SCALE_M_PER_N,
         plot_hz: float = 0.0,
+        live: bool = False,
     ) -> None:
         self.columns = columns
         self.rec = recording
@@ -300,7 +364,7 @@ class TelemetryLogger:
         self.force_scale = force_scale_m_per_n
         self._col = {c: i for i, c in enumerate(columns)}
         self._specs: list[tuple[SeriesSpec, list[int]]] = []
-        for spec in series_specs(description.joint_names):
+        for spec in series_specs(description.joint_names, live):
             idx = [self._col.get(c, -1) for c in spec.columns]
             if any(i >= 0 for i in idx):
                 self._specs.append((spec, idx))
@@ -407,6 +471,8 @@ class TelemetryLogger:
         nan = np.full(rows.shape[0], math.nan)
         for spec, idx in self._specs:
             data = np.stack([rows[:, i] if i >= 0 else nan for i in idx], axis=1)
+            if spec.reduce is not None:
+                data = reduce_joints(data, spec.reduce)
             scalars = data[:, 0] if data.shape[1] == 1 else data
             self.rec.send_columns(
                 spec.path, indexes=indexes, columns=rr.Scalars.columns(scalars=scalars)

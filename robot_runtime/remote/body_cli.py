@@ -90,10 +90,32 @@ def add_body_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--relax-action",
-        choices=("torque_off", "relax"),
-        default="torque_off",
-        help="what relaxed means: torque off, or torque on following the measured positions "
-        "(default torque_off)",
+        choices=("compliant", "torque_off", "relax"),
+        default="compliant",
+        help="what relaxed means: compliant (the measured pose held at --compliant-gain of the "
+        "servos' stiffness: standing), torque_off (limp), or relax (torque on following the "
+        "measured positions) (default compliant)",
+    )
+    parser.add_argument(
+        "--compliant-gain",
+        type=_positive,
+        default=0.3,
+        metavar="G",
+        help="fraction (0..1] of the servos' stiffness the compliant relax keeps (default 0.3)",
+    )
+    parser.add_argument(
+        "--torque-off-after-ms",
+        type=_non_negative,
+        default=10000.0,
+        metavar="MS",
+        help="torque off this long after a hold began, if no enable came (0: never; default 10000)",
+    )
+    parser.add_argument(
+        "--no-hold-resume",
+        dest="hold_resume",
+        action="store_false",
+        help="a watchdog hold never resumes by itself (default: the same brain's fresh "
+        "commands before --relax-after-ms resume it through the re-arm ramp)",
     )
     parser.add_argument(
         "--rearm-ramp-s",
@@ -114,6 +136,17 @@ def add_body_arguments(parser: argparse.ArgumentParser) -> None:
         type=_positive,
         metavar="HZ",
         help="cycle rate (default: the scenario's control rate; 200 on hardware)",
+    )
+    from robot_runtime import ratewatch
+
+    parser.add_argument(
+        "--rate-floor",
+        type=ratewatch.floor_argument,
+        metavar="F",
+        help="hold the robot (then the relax ladder) when the cycle rate stays below this "
+        f"fraction of --rate for {ratewatch.FLOOR_S:g} s (default: the hardware config's "
+        f"rate_floor, else {ratewatch.FLOOR_FRACTION:g}; 0: never); below "
+        f"{ratewatch.LOW_FRACTION:g} of it over {ratewatch.WINDOW_S:g} s is a rate_low event",
     )
     parser.add_argument(
         "--duration",
@@ -146,6 +179,7 @@ def run_body(args: argparse.Namespace) -> int:
     from robot_runtime.control.params import load_params
     from robot_runtime.description import load_description
     from robot_runtime.hardware import HardwareConfig, load_hardware
+    from robot_runtime.ratewatch import FLOOR_FRACTION
     from robot_runtime.remote.body_node import make_body_node
     from robot_runtime.remote.events import EventLog
     from robot_runtime.remote.watchdog import WatchdogConfig
@@ -163,6 +197,9 @@ def run_body(args: argparse.Namespace) -> int:
             relax_action=args.relax_action,
             rearm_ramp_s=args.rearm_ramp_s,
             stall_grace=args.stall_grace,
+            compliant_gain=args.compliant_gain,
+            torque_off_after_ms=args.torque_off_after_ms,
+            hold_resume=args.hold_resume,
         )
     except ValueError as exc:
         raise ConfigError("<command line>", "", None, str(exc)) from None
@@ -181,6 +218,9 @@ def run_body(args: argparse.Namespace) -> int:
             raise ConfigError("--hardware", "", None, "the hardware backend needs --hardware")
         hardware = load_hardware(args.hardware)
     rate = rate or 200.0
+    floor = args.rate_floor
+    if floor is None:
+        floor = hardware.rate_floor if hardware is not None else FLOOR_FRACTION
     # the zenoh config is checked before anything is built (a bad file is bad input)
     listening, _connecting = resolved_endpoints(settings)
     events = EventLog(args.events)
@@ -196,6 +236,7 @@ def run_body(args: argparse.Namespace) -> int:
             scenario=scenario,
             params=params,
             hardware=hardware,
+            rate_floor=floor,
         )
         stop = threading.Event()
 

@@ -3,7 +3,8 @@
 One thread does everything, once per cycle, paced to wall-clock deadlines::
 
     presence of the brain  -> watchdog
-    service calls          -> ACK (enable, disable, estop, clear_estop, tare, status, reset)
+    service calls          -> ACK (enable, disable, estop, clear_estop, tare, status, reset);
+                              one taken past its deadline is not executed (service_late)
     Body.read              -> joint states, bar wrench (sensor frame)
     newest COMMAND         -> decode (bad: rx_bad), order (older seq: rx_stale) -> watchdog
     watchdog.step          -> event log, device actions of the new mode
@@ -49,6 +50,7 @@ from robot_runtime.errors import ConfigError, HalError, MessageError
 from robot_runtime.hal import JointStates, Lifecycle
 from robot_runtime.loop import FT_TIMEOUT_S, Plant, TruthSample
 from robot_runtime.protection import Protection
+from robot_runtime.ratewatch import FLOOR_FRACTION, RATE_FLOOR, RateMonitor
 from robot_runtime.remote.events import EventLog
 from robot_runtime.remote.watchdog import (
     ACTIVE,
@@ -108,6 +110,7 @@ class NodeCounters:
         rx_ok, rx_bad, rx_stale: commands decoded and in order; that did not decode (and
             malformed service requests); older than the newest seen.
         svc_calls, svc_bad, svc_refused: service calls; malformed ones; refusals.
+        svc_late: service calls taken past their deadline, not executed (``service_late``).
         tx_errors: STATE or HEALTH that zenoh refused to send.
         hal_errors: device errors caught.
     """
@@ -120,6 +123,7 @@ class NodeCounters:
     svc_calls: int = 0
     svc_bad: int = 0
     svc_refused: int = 0
+    svc_late: int = 0
     tx_errors: int = 0
     hal_errors: int = 0
 
@@ -173,6 +177,8 @@ class BodyNode:
         reset_plant: puts the simulated robot back in its initial pose at time 0 (the
             devices closed meanwhile); ``None``: the ``reset`` service is refused.
         backend: the backend's name, for the words of a refused reset.
+        rate_floor: below this fraction of the cycle rate for 1 s the body holds the robot
+            itself (:mod:`robot_runtime.ratewatch`; 0: never).
     """
 
     def __init__(
@@ -191,6 +197,7 @@ class BodyNode:
         hang_until_enabled: bool = True,
         reset_plant: Callable[[], None] | None = None,
         backend: str | None = None,
+        rate_floor: float = FLOOR_FRACTION,
     ) -> None:
         if not (math.isfinite(cycle_dt_s) and cycle_dt_s > 0.0):
             raise ValueError(f"body node: cycle_dt_s must be finite and > 0, got {cycle_dt_s}")
@@ -251,6 +258,10 @@ class BodyNode:
         self.backend = backend or ("sim" if plant is not None else "hardware")
         #: when (body time, s) and why the simulated robot fell; ``None``: standing
         self.fallen: tuple[float, str] | None = None
+        #: the achieved cycle rate (robot_runtime.ratewatch): rate_low / rate_ok events; below
+        #: ``rate_floor`` of the rate for 1 s, a hold the body decides itself (then the ladder)
+        self.rate = RateMonitor(1.0 / cycle_dt_s, floor_fraction=rate_floor)
+        self._rate_seen: tuple[int, int | None] = (self.counters.overruns, None)
 
     # ------------------------------------------------------------------------ set-up
 
@@ -304,6 +315,7 @@ class BodyNode:
             end = math.inf if duration_s is None else wall0 + duration_s
             while not stop.is_set():
                 self.cycle()
+                self._watch_rate(time.monotonic())  # the paced loop only (not a test's steps)
                 deadline += period
                 now = time.perf_counter()
                 if now >= end:
@@ -338,6 +350,9 @@ class BodyNode:
             relax_action=self.config.relax_action,
             rearm_ramp_s=self.config.rearm_ramp_s,
             stall_grace=self.config.stall_grace,
+            compliant_gain=self.config.compliant_gain,
+            torque_off_after_ms=self.config.torque_off_after_ms,
+            hold_resume=self.config.hold_resume,
         )
         try:
             self.body.configure(t)
@@ -379,6 +394,22 @@ class BodyNode:
         every = max(1, round(HEALTH_PERIOD_S / self.dt))
         if c.cycles % every == 1 or every == 1:
             self._publish_health(now)
+
+    def _watch_rate(self, now: float) -> None:
+        """Feed the rate watch with this cycle's end (s, monotonic), the bus retries and
+        the overrun since the last cycle (not the link's round trip: the body's cycle never
+        waits for the brain); its events go to the log, and a ``rate_floor`` is a hold the
+        body decides itself (the watchdog's, applied by the next cycle)."""
+        overruns, retries0 = self._rate_seen
+        retries = getattr(getattr(self.body.bus, "stats", None), "retries", None)
+        retries = retries if isinstance(retries, int) else None
+        self._rate_seen = (self.counters.overruns, retries)
+        new = retries - retries0 if retries is not None and retries0 is not None else 0
+        late = self.counters.overruns != overruns
+        for ev in self.rate.tick(now, retries=new, overrun=late):
+            self._record(ev.event, ev.words)
+            if ev.event == RATE_FLOOR:
+                self.wd.device_hold(now, "rate_floor_hold", ev.words)
 
     # ------------------------------------------------------------------------ reading
 
@@ -504,7 +535,7 @@ class BodyNode:
             rtt = now - cmd.state_stamp
             if 0.0 <= rtt < RTT_MAX_S:
                 self._rtts.add(rtt)
-        if self.wd.command(arrival):
+        if self.wd.command(arrival, cmd.state_stamp):
             self._goal[:] = cmd.goal_rad
             self.state.cmd_seq = h.seq
             self.state.cmd_stamp = h.stamp
@@ -525,6 +556,10 @@ class BodyNode:
         try:
             if tr.mode == HOLD:
                 body.hold(t, tr.reason)
+                self._hold[:] = body.safety.last_sent
+            elif tr.mode == REARM and tr.event == "hold_resumed":
+                # the ramp starts where the robot is now (torque stayed on in the hold)
+                body.safety.resync(self.state.position_rad)
                 self._hold[:] = body.safety.last_sent
             elif tr.mode == RELAXED and (
                 self.config.relax_action == "torque_off" or self._protection_stop is not None
@@ -565,12 +600,24 @@ class BodyNode:
             target[:] = self._goal
         elif mode == HOLD:
             target[:] = self._hold
-        elif mode == RELAXED and self.config.relax_action == "relax" and not self._protection_stop:
+        elif (
+            mode == RELAXED
+            and self.config.relax_action != "torque_off"
+            and not self._protection_stop
+        ):
             pos = self.state.position_rad
             if not np.all(np.isfinite(pos)):
                 sent_out[:] = self._nan
                 return
-            target[:] = pos
+            if self.config.relax_action == "compliant":
+                # no gain control in the HAL: a position servo's torque is kp * (goal - q),
+                # so the goal q + g * (hold - q) acts as a spring of stiffness g * kp pulling
+                # towards the held pose (the servo's own damping unchanged)
+                np.subtract(self._hold, pos, out=target)
+                target *= self.config.compliant_gain
+                target += pos
+            else:
+                target[:] = pos
         else:
             sent_out[:] = self._nan
             return
@@ -589,12 +636,24 @@ class BodyNode:
         c = self.counters
         c.svc_calls += 1
         try:
-            _h, text = msg.decode_request(call.payload)
-            args = _parse_args(call.name, text)
+            req = msg.decode_call(call.payload)
+            args = _parse_args(call.name, req.text)
         except (MessageError, ValueError) as exc:
             c.rx_bad += 1
             c.svc_bad += 1
             self._reply(call, False, f"refused: malformed {call.name} request: {exc}")
+            return
+        late = req.late_by_s(now, call.received_s)
+        if late > 0.0:
+            # its caller has given up (or is about to): executing it now would make the two
+            # sides disagree; nothing is done, the refusal is for a caller still listening
+            c.svc_late += 1
+            words = (
+                f"{call.name} call dropped, not executed: taken {late * 1e3:.0f} ms past its "
+                f"deadline ({_deadline_words(req, now, call.received_s)})"
+            )
+            self._record("service_late", words)
+            self._reply(call, False, f"refused: late: {words}")
             return
         try:
             ok, words = self._handle(call.name, args, now)
@@ -790,6 +849,9 @@ class BodyNode:
                 "relax_action": self.config.relax_action,
                 "rearm_ramp_s": self.config.rearm_ramp_s,
                 "stall_grace": self.config.stall_grace,
+                "compliant_gain": self.config.compliant_gain,
+                "torque_off_after_ms": self.config.torque_off_after_ms,
+                "hold_resume": self.config.hold_resume,
             },
             "counters": {
                 "cycles": c.cycles,
@@ -801,10 +863,13 @@ class BodyNode:
                 "queue_dropped": self._commands.dropped,
                 "watchdog_holds": self.wd.holds,
                 "relaxes": self.wd.relaxes,
+                "hold_resumes": self.wd.hold_resumes,
+                "torque_off_timeouts": self.wd.torque_offs,
                 "body_stalls": self.wd.stalls,
                 "svc_calls": c.svc_calls,
                 "svc_bad": c.svc_bad,
                 "svc_refused": c.svc_refused,
+                "svc_late": c.svc_late,
                 "tx_errors": c.tx_errors,
                 "hal_errors": c.hal_errors,
                 "safety_clamped_step": body.safety.counters.clamped_step,
@@ -912,6 +977,17 @@ class BodyNode:
             except Exception as exc:
                 self.events.record(t, "close_failed", f"{exc}", mode)
         self.stopped.set()
+
+
+def _deadline_words(req: msg.Request, now: float, received_s: float) -> str:
+    parts = []
+    if math.isfinite(req.ttl_ms):
+        parts.append(
+            f"budget {req.ttl_ms:.0f} ms, received {(now - received_s) * 1e3:.0f} ms before"
+        )
+    if math.isfinite(req.deadline_s):
+        parts.append("the caller's deadline on the body's clock")
+    return "; ".join(parts)
 
 
 def _none(v: float) -> float | None:
@@ -1038,8 +1114,10 @@ def make_body_node(
     scenario: Scenario | None = None,
     params: ControllerParams | None = None,
     hardware: HardwareConfig | None = None,
+    rate_floor: float = FLOOR_FRACTION,
 ) -> BodyNode:
-    """A :class:`BodyNode` on the backend ``backend`` (see :func:`build_backend`)."""
+    """A :class:`BodyNode` on the backend ``backend`` (see :func:`build_backend`);
+    ``rate_floor``: see :class:`robot_runtime.ratewatch.RateMonitor`."""
     parts = build_backend(
         backend, description, cycle_dt_s, scenario=scenario, params=params, hardware=hardware
     )
@@ -1056,6 +1134,7 @@ def make_body_node(
             on_close=parts.on_close,
             reset_plant=parts.reset,
             backend=backend,
+            rate_floor=rate_floor,
         )
     except BaseException:
         parts.body.close_quietly()

@@ -92,7 +92,7 @@ def _add_link_arguments(p: argparse.ArgumentParser, brain: bool) -> None:
 def add_brain_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments of ``robot-runtime brain``."""
     from robot_runtime.argtypes import duration as _duration
-    from robot_runtime.argtypes import positive_ms
+    from robot_runtime.argtypes import non_negative, positive_ms
 
     _add_link_arguments(p, brain=True)
     p.add_argument("--controller", help="controller name or TOML path (default: the scenario's)")
@@ -114,8 +114,27 @@ def add_brain_arguments(p: argparse.ArgumentParser) -> None:
         "--state-timeout-ms",
         type=positive_ms,
         metavar="MS",
-        help="no STATE for this long and the body counts as hung (default 300 ms; a killed "
+        help="no STATE for this long and the brain stops commanding (default 300 ms; a killed "
         "body is noticed at once by its presence token)",
+    )
+    p.add_argument(
+        "--ride-through-ms",
+        type=non_negative,
+        metavar="MS",
+        help="after a state timeout, wait this long for STATE before the body counts as lost; "
+        "also how long a body in hold is commanded on so that it resumes (default 1000; 0: "
+        "end the run at once). The brain never e-stops a body it lost: its watchdog holds",
+    )
+    from robot_runtime import ratewatch
+
+    p.add_argument(
+        "--rate-floor",
+        type=ratewatch.floor_argument,
+        metavar="F",
+        help="stop commanding (the body's watchdog holds, then its relax ladder) when the "
+        f"brain's tick rate stays below this fraction of the control rate for "
+        f"{ratewatch.FLOOR_S:g} s (default {ratewatch.FLOOR_FRACTION:g}; 0: never); below "
+        f"{ratewatch.LOW_FRACTION:g} of it over {ratewatch.WINDOW_S:g} s is a rate_low event",
     )
     p.add_argument("--out", type=Path, help="output folder (default: results/brain-SCENARIO)")
     p.add_argument("--trace-format", choices=("npz", "csv"), default="npz")
@@ -133,10 +152,17 @@ def _brain_settings(args: argparse.Namespace) -> BrainSettings:
     """The brain's settings from ``--state-timeout-ms`` (``brain``, and ``sim --split``)."""
     from robot_runtime.remote.brain_node import BrainSettings
 
+    kw: dict[str, float] = {}
     ms = getattr(args, "state_timeout_ms", None)
-    if ms is None:
-        return BrainSettings(enable_timeout_s=None)
-    return BrainSettings(enable_timeout_s=None, state_timeout_s=ms * 1e-3)
+    if ms is not None:
+        kw["state_timeout_s"] = ms * 1e-3
+    ride = getattr(args, "ride_through_ms", None)
+    if ride is not None:
+        kw["ride_through_s"] = ride * 1e-3
+    floor = getattr(args, "rate_floor", None)
+    if floor is not None:
+        kw["rate_floor"] = floor
+    return BrainSettings(enable_timeout_s=None, **kw)
 
 
 def _keys(robot: str, prefix: str | None) -> Keys:

@@ -15,13 +15,25 @@ two stand-ins:
 
 Failure detection (the acceptance figure: the brain stops commanding and reports within
 200 ms of the body's death): the body's liveliness token going away wakes the brain at once
-(zenoh notices a killed process in a few ms); a body that stops publishing while its token
-stays (hung, link cut) is noticed after ``state_timeout_s`` (0.3 s) without a STATE (counted
-from the brain's wake-up when the host stalled the brain itself: ``LinkStats.stalls``); a body
-whose mode leaves ``active``/``rearm`` (hold, relaxed, e-stop, fault, disabled) is reported
-with the mode and the body's words.  Each is a
-:class:`~robot_runtime.errors.CommunicationError` of device ``"body <prefix>"``, which the
-loop catches in its one place: no COMMAND is published after it.
+(zenoh notices a killed process in a few ms).  The body owns the safe state (docs/body.md,
+"The safe-state ladder"): a brain that misses STATE never e-stops it.
+
+- No STATE for ``state_timeout_s`` (0.3 s; counted from the brain's wake-up when the host
+  stalled the brain itself: ``LinkStats.stalls``) while the token stays (hung, link cut): the
+  brain stops commanding at once (event ``state_timeout``; the body's watchdog holds) and
+  waits up to ``ride_through_s`` for STATE; when it comes back the brain commands again from
+  the measured positions (``state_resumed``), else the body is lost.
+- A body in ``hold`` is commanded on for up to ``ride_through_s`` (event ``body_hold``): a
+  watchdog hold resumes by itself on those fresh commands (``body_resumed``).
+- A body whose mode leaves ``active``/``rearm`` otherwise (relaxed, e-stop, fault, disabled,
+  a hold longer than that) is reported with the mode and the body's words.
+
+Each loss is a :class:`~robot_runtime.errors.CommunicationError` of device ``"body <prefix>"``,
+which the loop catches in its one place: no COMMAND is published after it, and the loop's
+e-stop after a lost body is not sent (``estop_not_sent``): the body's watchdog holds and
+relaxes by its ladder.  Service calls carry their deadline on the body's clock, learned from
+STATE stamps (:meth:`StateFeed.body_clock`); a call the body takes late is not executed, so
+``<service>_not_delivered`` means the body did not do it.
 
 Every STATE payload is decoded on the brain's thread (zenoh's callback only queues it); a
 malformed, truncated, oversized, wrong-version, wrong-robot, out-of-order or non-finite one is
@@ -54,6 +66,7 @@ from robot_runtime.description import RobotDescription
 from robot_runtime.errors import CommunicationError, LifecycleError, LinkError, MessageError
 from robot_runtime.hal import JointStates, Wrench
 from robot_runtime.loop import LoopResult, SensorMount, TruthSample, trace_columns
+from robot_runtime.ratewatch import RateMonitor
 from robot_runtime.safety import SafetyLimits, SafetyStage
 from robot_runtime.transport import messages as msg
 from robot_runtime.transport.keys import ANY_BODY_PRESENCE, Keys, prefix_of_presence
@@ -67,10 +80,12 @@ STALL_S = 0.05
 #: Body modes in which it follows the brain's commands.
 FOLLOWING = ("active", "rearm")
 _MODE_WORDS = {
-    "inactive": "is disabled (torque off): someone called disable",
-    "hold": "holds the robot at its measured pose (its command watchdog or an operator); a "
-    "hold never resumes by itself: `robot-runtime enable` re-arms",
-    "relaxed": "relaxed the robot (torque off after a hold)",
+    "inactive": "is disabled (torque off): someone called disable, or a relaxed hold timed out",
+    "hold": "holds the robot at its measured pose and did not resume on the brain's commands "
+    "(a sensor fault, a protection stop, or a hold longer than the ride-through): "
+    "`robot-runtime enable` re-arms",
+    "relaxed": "relaxed the robot after a hold (its relax action: compliant by default); only "
+    "`robot-runtime enable` resumes",
     "estop": "is e-stopped (latched: `robot-runtime clear-estop`, then enable)",
     "fault": "reports a device fault",
 }
@@ -91,14 +106,28 @@ class BrainSettings:
         service_timeout_s: timeout of the hold, disable and e-stop calls (the body may be
             gone: record it and go on).
         health_period_s: period of the brain's HEALTH messages.
+        ride_through_s: after a state timeout, how long to wait for STATE to come back
+            before the body counts as lost; also how long a body in ``hold`` is commanded
+            on so that it can resume (1 s: the body's default ``relax_after_ms``); 0: a state
+            timeout or a hold ends the run at once.
+        reply_share: the share of a call's timeout left for the reply's flight: the body
+            must take the call within ``(1 - reply_share) * timeout`` of its sending.
+        rate_floor: below this fraction of the control rate for 1 s (ticks: STATEs the brain
+            answered) the brain stops commanding, the body's watchdog holds
+            (:mod:`robot_runtime.ratewatch`; 0: never).
     """
 
     state_timeout_s: float = 0.3
     connect_timeout_s: float = 3.0
     enable_timeout_s: float | None = 5.0
     call_timeout_s: float = 2.0
-    service_timeout_s: float = 0.3
+    # a deadline half of it away covers one of TCP's retransmissions (200 ms at least) and a
+    # round trip: at 10 % loss a 0.3 s timeout let the closing disable arrive late (dropped)
+    service_timeout_s: float = 1.0
     health_period_s: float = 0.2
+    ride_through_s: float = 1.0
+    reply_share: float = 0.5
+    rate_floor: float = 0.5
 
 
 class _StateQueue(FifoBox):
@@ -143,6 +172,9 @@ class LinkStats:
         last_command_s: when the brain published its last COMMAND.
         stalls: waits for a STATE that woke more than :data:`STALL_S` late (the host
             descheduled the brain): the state timeout restarted at the wake-up.
+        outages, outages_resumed: state timeouts ridden through; those after which STATE
+            came back and the brain commanded again.
+        body_holds, body_resumed: holds of the body seen while commanding; those it resumed.
     """
 
     capacity: int
@@ -164,6 +196,10 @@ class LinkStats:
     body_lost_s: float | None = None
     last_command_s: float | None = None
     stalls: int = 0
+    outages: int = 0
+    outages_resumed: int = 0
+    body_holds: int = 0
+    body_resumed: int = 0
 
     def __post_init__(self) -> None:
         self.rtt_ms = np.full(self.capacity, math.nan)
@@ -216,6 +252,10 @@ class LinkStats:
             "body_lost_monotonic_s": self.body_lost_s,
             "last_command_monotonic_s": self.last_command_s,
             "brain_stalls": self.stalls,
+            "outages": self.outages,
+            "outages_resumed": self.outages_resumed,
+            "body_holds": self.body_holds,
+            "body_resumed": self.body_resumed,
         }
 
 
@@ -241,6 +281,10 @@ class StateFeed:
         self.ever_present = False
         self.lost_s: float | None = None
         self._echo_seq: int | None = None
+        # arrival (brain clock) minus stamp (body clock) of recent STATEs: their minimum is
+        # the clock offset plus the fastest one-way trip
+        self._offsets = np.full(256, math.inf)
+        self._n_offsets = 0
         self._queue = _StateQueue()
         self._lock = threading.Lock()
         link.subscribe(link.keys.state, self._queue)
@@ -293,6 +337,8 @@ class StateFeed:
                     self.stats.add_rtt((arrival - state.cmd_stamp) * 1e3)
                 self._echo_seq = state.cmd_seq
             self.header, self.state, self.arrival_s = h, state, arrival
+            self._offsets[self._n_offsets % self._offsets.size] = arrival - h.stamp
+            self._n_offsets += 1
             self.stats.rx_ok += 1
             changed = True
         return changed
@@ -322,6 +368,14 @@ class StateFeed:
                 deadline = now + timeout_s
                 left = timeout_s
             self._queue.ready.wait(left)
+
+    def body_clock(self, now: float) -> float:
+        """The body's monotonic clock (s) at the brain's ``now`` (s), from the STATE stamps of
+        the last 256 STATEs (it lags the true one by the fastest one-way trip); NaN before a
+        STATE came."""
+        if self._n_offsets == 0:
+            return math.nan
+        return now - float(self._offsets.min())
 
     def age_s(self) -> float:
         """Time since the STATE in hand arrived, or since the brain resumed from a stall of
@@ -376,6 +430,11 @@ class RemoteBody:
         self.lost: str | None = None
         #: the mode the body left following for (its own safe state), if that ended the run
         self.left_mode: str | None = None
+        self._held_since = math.nan  # when the brain first saw the body in hold (monotonic s)
+        #: the brain loop's rate watch, restarted when commanding resumes after an outage or
+        #: a hold: the ladder owns those (the outage has its own events), and the ticks it
+        #: missed must not then count as a rate below the floor
+        self.rate_watch: RateMonitor | None = None
         self._commanding = False
         self._connected = False
         self._seq = 0
@@ -492,9 +551,9 @@ class RemoteBody:
             self._check_alive()
             if deadline is not None and time.monotonic() > deadline:
                 mode = state.mode if state is not None else "unknown"
-                raise CommunicationError(
-                    self.name,
-                    f"still {mode} after {timeout_s:.1f} s (expected {' or '.join(modes)})",
+                # a timeout: the body keeps its own safe state (no e-stop for it)
+                raise self._lose(
+                    f"still {mode} after {timeout_s:.1f} s (expected {' or '.join(modes)})"
                 )
             if not self.feed.wait_next(self.settings.state_timeout_s):
                 self._check_alive()
@@ -538,7 +597,7 @@ class RemoteBody:
                 self.on_report(f"{self.name}: {reason}")
         return CommunicationError(self.name, reason)
 
-    def _check_alive(self) -> None:
+    def _check_alive(self, t: float = math.nan) -> None:
         if self.feed.gone:
             lost = self.feed.lost_s
             ago = (time.monotonic() - lost) * 1e3 if lost is not None else math.nan
@@ -547,6 +606,12 @@ class RemoteBody:
                 "died or closed its session; the brain stopped commanding"
             )
         age = self.feed.age_s()
+        if age > self.settings.state_timeout_s and self._commanding:
+            if self.settings.ride_through_s > 0.0 and self._ride_out(age, t):
+                return
+            if self.feed.gone:
+                self._check_alive()  # not commanding any more: says the token went
+            age = self.feed.age_s()
         if age > self.settings.state_timeout_s:
             dropped = self.feed.last_rejected
             why = f"; last payload dropped: {dropped}" if dropped else ""
@@ -555,6 +620,56 @@ class RemoteBody:
                 f"{self.settings.state_timeout_s * 1e3:.0f} ms){why}: the body is hung or the "
                 "link is cut; the brain stopped commanding"
             )
+
+    def _ride_out(self, age: float, t: float) -> bool:
+        """No STATE for ``age`` (s) while commanding: stop commanding (the body's watchdog
+        holds) and wait up to ``ride_through_s`` for STATE; ``True`` when it came back and
+        the brain commands again from the measured positions."""
+        feed, s = self.feed, self.settings
+        self._commanding = False
+        feed.stats.outages += 1
+        self._event(
+            t,
+            "state_timeout",
+            f"no valid STATE for {age * 1e3:.0f} ms (limit {s.state_timeout_s * 1e3:.0f} ms): "
+            f"stopped commanding, the body's watchdog holds; waiting up to "
+            f"{s.ride_through_s:g} s for it (no e-stop)",
+        )
+        end = time.monotonic() + s.ride_through_s
+        while feed.age_s() > s.state_timeout_s:
+            left = end - time.monotonic()
+            if left <= 0.0 or feed.gone:
+                return False
+            feed.wait_next(min(left, s.state_timeout_s))
+        state = feed.state
+        assert state is not None
+        self.safety.resync(state.position_rad)
+        self._commanding = True
+        feed.stats.outages_resumed += 1
+        if self.rate_watch is not None:
+            self.rate_watch.reset()
+        self._event(
+            t,
+            "state_resumed",
+            f"STATE back (body {state.mode}): commanding again from the measured positions",
+        )
+        return True
+
+    def _ride_hold(self, t: float) -> bool:
+        """The body holds while the brain commands: ``True`` to command on (within
+        ``ride_through_s`` of the first STATE in hold), so a watchdog hold can resume."""
+        now = time.monotonic()
+        if not math.isfinite(self._held_since):
+            self._held_since = now
+            self.feed.stats.body_holds += 1
+            if self.settings.ride_through_s > 0.0:
+                self._event(
+                    t,
+                    "body_hold",
+                    f"the body holds: commanding on for up to {self.settings.ride_through_s:g} "
+                    "s so that it can resume",
+                )
+        return now - self._held_since < self.settings.ride_through_s
 
     def _mode_reason(self, mode: str) -> str:
         """The body's own words on why it is in ``mode`` (its ``status`` service: the
@@ -584,9 +699,19 @@ class RemoteBody:
             CommunicationError: the body's presence is gone, no STATE for
                 ``state_timeout_s``, or its mode says it no longer follows.
         """
-        self._check_alive()
+        self._check_alive(t)
         state = self.feed.state
         assert state is not None  # connect() waited for one
+        if self._commanding and state.mode == "hold" and self._ride_hold(t):
+            return msg.fill_observation(self._obs, state, t)
+        if self._commanding and state.mode in FOLLOWING and math.isfinite(self._held_since):
+            held = (time.monotonic() - self._held_since) * 1e3
+            self._held_since = math.nan
+            self.feed.stats.body_resumed += 1
+            self.safety.resync(state.position_rad)
+            if self.rate_watch is not None:
+                self.rate_watch.reset()
+            self._event(t, "body_resumed", f"the body resumed ({state.mode}) after {held:.0f} ms")
         if self._commanding and state.mode not in FOLLOWING:
             words = _MODE_WORDS.get(state.mode, "stopped following")
             why = self._mode_reason(state.mode)
@@ -632,11 +757,20 @@ class RemoteBody:
         if self.feed.gone:
             self._event(t, f"{name}_not_delivered", "the body is gone")
             return
+        timeout = self.settings.service_timeout_s
+        now = time.monotonic()
+        # the body executes it only if it takes it by then (its own clock): the rest of the
+        # timeout is for the reply, so no reply means it was not done
+        deadline = self.feed.body_clock(now) + (1.0 - self.settings.reply_share) * timeout
         try:
             # the body logs its own reason for the call; the brain's is in its events
-            ok, text = self.link.call(name, "", self.settings.service_timeout_s)
+            ok, text = self.link.call(name, "", timeout, deadline_s=deadline)
         except LinkError as exc:
-            self._event(t, f"{name}_not_delivered", str(exc))
+            self._event(
+                t,
+                f"{name}_not_delivered",
+                f"{exc}; its deadline passed, so the body drops it (service_late): not executed",
+            )
             return
         if not ok:
             self._event(t, f"{name}_refused", text)
@@ -645,7 +779,13 @@ class RemoteBody:
         """Hold the measured pose: one last COMMAND at the newest STATE's positions, then no
         more (the body's watchdog holds; a hold never resumes by itself)."""
         state = self.feed.state
-        if self._commanding and state is not None and not self.feed.gone:
+        # not into a body that already holds: a fresh command would resume its watchdog hold
+        if (
+            self._commanding
+            and state is not None
+            and state.mode in FOLLOWING
+            and not self.feed.gone
+        ):
             self.safety.resync(state.position_rad)
             self._publish(self.safety.last_sent)
         self._commanding = False
@@ -661,11 +801,21 @@ class RemoteBody:
         """Stop commanding and ask the body to e-stop (torque off, latched).
 
         When the run ended because the body itself left following (hold, relaxed, e-stop,
-        fault, disabled), its own safe state stands and is not escalated: turning torque off
-        under a holding humanoid would drop it.  The event says so.
+        fault, disabled), or because the brain lost the body (no STATE, presence gone), the
+        body's own safe state stands and is not escalated: turning torque off under a holding
+        humanoid would drop it, and a timeout is the body watchdog's to act on.  The event
+        says so.  (An operator's ``robot-runtime estop`` calls the service itself: it latches.)
         """
         self._commanding = False
         self._event(t, "estop", reason)
+        if self.lost is not None and self.left_mode is None:
+            self._event(
+                t,
+                "estop_not_sent",
+                f"the brain lost the body ({self.lost}); its watchdog holds, then relaxes "
+                "(stop, not limp): not escalated to a torque-off",
+            )
+            return
         if self.left_mode is not None:
             self._event(
                 t,
@@ -846,6 +996,9 @@ def run_brain(
         if on_connected is not None:
             on_connected()
         tel = _Telemetry(link, trace_columns(description.joint_names), stats, s.health_period_s)
+        # the brain's tick rate (the STATEs it answers, the round trip in the row): below the
+        # floor it stops commanding and the body's watchdog holds (no torque off)
+        body.rate_watch = RateMonitor(1.0 / control_dt_s, floor_fraction=s.rate_floor)
         result = run_closed_loop(
             description,
             params,
@@ -858,6 +1011,9 @@ def run_brain(
             realtime=False,  # the body paces: one tick per STATE
             progress=progress,
             on_tick=tel.tick,
+            rate=body.rate_watch,
+            on_rate=(lambda t, ev: on_report(f"{ev.event}: {ev.words}")) if on_report else None,
+            rate_hold_only=True,
         )
         tel.health(time.monotonic(), "inactive")
         return BrainResult(result, stats, body.lost)

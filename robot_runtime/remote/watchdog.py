@@ -5,19 +5,35 @@ monotonic clock, the one the caller stamps command arrivals with), and the body 
 the mode into device actions.  Modes (:data:`robot_runtime.transport.messages.MODES`)::
 
     inactive --enable--> rearm --ramp done--> active
-        ^                  |  \\                 |
-        |                  |   +--- no command for cmd_timeout, brain lost, sensor fault
-        |                  v                    v
-        +---disable---- hold --relax_after--> relaxed
+        ^                 ^ |  \\                 |
+        |                 | |   +--- no command for cmd_timeout, brain lost, sensor fault
+        |     hold_resumed| v                    v
+        +---disable---- hold --relax_after--> relaxed --torque_off_after--> inactive
     any --estop--> estop (latched) --clear_estop--> inactive
     any but estop --device fault--> fault --enable (the node recovers the devices first)--> rearm
     any but rearm/active --reset (simulated body: back on its feet)--> inactive
 
-* Not enabled (inactive, hold, relaxed, estop, fault): commands are ignored and counted.
+* Not enabled (inactive, hold, relaxed, estop, fault): commands are ignored and counted
+  (but for the one that resumes a hold, below).
 * ``enable`` re-arms from the measured positions: the goal sent is
   ``hold + a * (cmd - hold)`` with ``a`` rising linearly from 0 (first command after the
   enable) to 1 over ``rearm_ramp_s``; then ``active`` (event ``rearmed``).
-* A hold never resumes by itself when commands come back: only an explicit enable re-arms.
+* The safe-state ladder after a hold (times from the start of the hold)::
+
+      0                  hold: the measured positions, full stiffness
+      < relax_after_ms   a fresh command of the same brain resumes by itself (hold_resumed)
+      relax_after_ms     relaxed: relax_action (default compliant: the measured pose at
+                         compliant_gain of the servo stiffness); only enable resumes
+      torque_off_after_ms  torque off (torque_off_timeout, mode inactive); 0 = never
+
+  Only a hold of the command watchdog (``watchdog_hold``: the brain fell silent, its presence
+  token still there) resumes by itself, and only on a command that is *fresh*: it answers a
+  STATE the body published after the hold began (``answers_s`` of :meth:`Watchdog.command`,
+  the echoed STATE stamp on the body's own clock) and comes before ``relax_after_ms``; the
+  brain's presence token going or coming (another session: not the same brain) forfeits it,
+  as does any other cause of the hold (sensor fault, protection stop, brain lost).  The
+  resume re-arms through the same ramp as ``enable``, from the positions measured then
+  (``hold_resumes`` counts them; ``hold_resume = False`` turns it off).
 * The brain's silence is measured over time the body was running to hear it: when the
   caller reports that its own loop stalled (:meth:`Watchdog.stalled`: the host descheduled
   it longer than half ``cmd_timeout_ms``), only about one period of the gap counts, so a
@@ -25,8 +41,12 @@ the mode into device actions.  Modes (:data:`robot_runtime.transport.messages.MO
   ``body_stalled``; ``stall_grace = False`` counts the whole gap).  Stalls in a row still
   add up: a brain that went silent is held after ``cmd_timeout_ms`` of listening, whatever
   the stalls; its presence token going away holds at once, stall or not.
-* In ``relaxed``, ``relax_action`` says what the body does: ``torque_off`` (limp) or
-  ``relax`` (torque on, goals following the measured positions: compliant, no stiffness).
+* In ``relaxed``, ``relax_action`` says what the body does: ``compliant`` (the default:
+  "stop, not limp", standing is a biped's safe state; the measured pose held at
+  ``compliant_gain`` of the servos' stiffness, see the body node), ``torque_off`` (limp) or
+  ``relax`` (torque on, goals following the measured positions: no stiffness at all).
+* Torque goes off only by an e-stop, a disable, a latched device fault, a protection stop's
+  relax, the ``torque_off`` relax action, or ``torque_off_after_ms`` in the ladder.
 """
 
 from __future__ import annotations
@@ -46,15 +66,17 @@ REARM = "rearm"
 DRIVEN = (REARM, ACTIVE)
 #: Modes in which the servos' torque is off.
 TORQUE_OFF_MODES = (INACTIVE, ESTOP, FAULT)
-RELAX_ACTIONS = ("torque_off", "relax")
+RELAX_ACTIONS = ("compliant", "torque_off", "relax")
 #: Every event name the watchdog emits (``started``/``stopped`` come from the node).
 EVENTS = (
     "enabled",
     "rearmed",
     "watchdog_hold",
+    "hold_resumed",
     "brain_lost",
     "brain_present",
     "relaxed",
+    "torque_off_timeout",
     "disabled",
     "estop",
     "estop_cleared",
@@ -73,7 +95,14 @@ class WatchdogConfig:
         cmd_timeout_ms: a driven body holds when no fresh valid command came for this long
             (ms, > 0).
         relax_after_ms: a hold becomes ``relaxed`` after this long (ms, >= 0).
-        relax_action: ``"torque_off"`` or ``"relax"`` (see the module docstring).
+        relax_action: ``"compliant"`` (default), ``"torque_off"`` or ``"relax"`` (see the
+            module docstring).
+        compliant_gain: the fraction of the servos' stiffness kept by the ``compliant``
+            relax (0 < g <= 1): the goal is ``measured + g * (hold - measured)``.
+        torque_off_after_ms: torque off this long after a hold began (ms, from the hold, so
+            it comes after ``relax_after_ms``); 0: never (the relaxed state stays).
+        hold_resume: a watchdog hold resumes by itself on the same brain's fresh commands
+            before ``relax_after_ms``.
         rearm_ramp_s: duration of the ramp from the measured positions to the brain's goals
             after an enable (s, > 0).
         stall_grace: a stall of the body's own loop restarts the command timeout at the
@@ -83,17 +112,29 @@ class WatchdogConfig:
     # over TCP's 200 ms minimum retransmission timeout: one lost segment must not hold the robot
     cmd_timeout_ms: float = 250.0
     relax_after_ms: float = 1000.0
-    relax_action: str = "torque_off"
+    relax_action: str = "compliant"
     rearm_ramp_s: float = 1.0
     stall_grace: bool = True
+    compliant_gain: float = 0.3
+    torque_off_after_ms: float = 10000.0
+    hold_resume: bool = True
 
     def __post_init__(self) -> None:
         _check("cmd_timeout_ms", self.cmd_timeout_ms, strict=True)
         _check("relax_after_ms", self.relax_after_ms, strict=False)
         _check("rearm_ramp_s", self.rearm_ramp_s, strict=True)
-        if not isinstance(self.stall_grace, bool):
+        _check("torque_off_after_ms", self.torque_off_after_ms, strict=False)
+        for name in ("stall_grace", "hold_resume"):
+            value = getattr(self, name)
+            if not isinstance(value, bool):
+                raise ValueError(f"watchdog: {name} must be true or false, got {value!r}")
+        g = self.compliant_gain
+        if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 < g <= 1.0:
+            raise ValueError(f"watchdog: compliant_gain must be a number in (0, 1], got {g!r}")
+        if 0.0 < self.torque_off_after_ms <= self.relax_after_ms:
             raise ValueError(
-                f"watchdog: stall_grace must be true or false, got {self.stall_grace!r}"
+                f"watchdog: torque_off_after_ms ({self.torque_off_after_ms:g}) must be longer "
+                f"than relax_after_ms ({self.relax_after_ms:g}), or 0 (never)"
             )
         if self.relax_action not in RELAX_ACTIONS:
             raise ValueError(
@@ -139,6 +180,8 @@ class Watchdog:
         ignored: commands that arrived while not enabled (``command_ignored``).
         holds: holds entered from a driven mode (``watchdog_hold`` and ``brain_lost``).
         relaxes: holds that became ``relaxed``.
+        hold_resumes: watchdog holds that resumed by themselves (``hold_resumed``).
+        torque_offs: relaxed holds whose torque went off at ``torque_off_after_ms``.
         stalls: stalls of the body's own loop reported (:meth:`stalled`).
         estop_reason, fault_reason: why the e-stop or the fault was entered (``None``: not).
     """
@@ -149,6 +192,8 @@ class Watchdog:
         self.ignored = 0
         self.holds = 0
         self.relaxes = 0
+        self.hold_resumes = 0
+        self.torque_offs = 0
         self.stalls = 0
         self.estop_reason: str | None = None
         self.fault_reason: str | None = None
@@ -161,6 +206,7 @@ class Watchdog:
         self._stalled_at = -math.inf  # when the last stall ended (the caller's resume)
         self._ramp_start = math.nan
         self._hold_since = math.nan
+        self._resumable = False  # the hold in hand may resume on a fresh command
         self._pending: list[Transition] = []
         self._out: list[Transition] = []
 
@@ -263,9 +309,15 @@ class Watchdog:
 
     # -------------------------------------------------------------------------- inputs
 
-    def command(self, now: float) -> bool:
+    def command(self, now: float, answers_s: float = math.nan) -> bool:
         """A fresh valid command arrived at ``now``; ``True`` if it is to be applied (rearm,
-        active), else it is counted as ignored."""
+        active, or the command that resumes a hold), else it is counted as ignored.
+
+        ``answers_s`` is the stamp of the STATE the command answers, on the caller's clock
+        (s; NaN: unknown): in a resumable hold, a command answering a STATE sent after the
+        hold began, before ``relax_after_ms``, resumes it (see the module docstring)."""
+        if self.mode == HOLD and self._may_resume(now, answers_s):
+            self._resume(now)
         if self.mode not in DRIVEN:
             self.ignored += 1
             return False
@@ -279,11 +331,36 @@ class Watchdog:
             self._ramp_start = max(now, self._enabled_at)
         return True
 
+    def _may_resume(self, now: float, answers_s: float) -> bool:
+        return (
+            self._resumable
+            and self.config.hold_resume
+            and self.brain_present
+            and answers_s >= self._hold_since  # NaN: False
+            and now - self._hold_since < self._relax_s
+        )
+
+    def _resume(self, now: float) -> None:
+        held = (now - self._hold_since) * 1e3
+        self.hold_resumes += 1
+        self._enabled_at = now
+        self._forgiven_s = 0.0
+        self._ramp_start = math.nan
+        self._to(
+            REARM,
+            "hold_resumed",
+            f"the brain's fresh commands came back after a {held:.0f} ms hold (before "
+            f"relax_after {self.config.relax_after_ms:g} ms): ramping from the measured "
+            f"positions to its goals over {self.config.rearm_ramp_s:g} s",
+            now,
+        )
+
     def brain(self, alive: bool, now: float) -> None:
         """The brain's presence token appeared (``alive``) or went away."""
         if alive == self.brain_present:
             return
         self.brain_present = alive
+        self._resumable = False  # another session: not the brain whose silence held it
         if alive:
             self._event("brain_present", "the brain's presence token appeared", now)
         elif self.mode in DRIVEN:
@@ -327,10 +404,11 @@ class Watchdog:
     def device_hold(self, now: float, event: str, reason: str) -> None:
         """A stop the body decides itself (an F/T fault, a protection stop): a driven body
         holds, and relaxes after ``relax_after_ms`` as after a lost brain; otherwise only
-        the event is logged."""
+        the event is logged (and a hold in hand no longer resumes by itself)."""
         if self.mode in DRIVEN:
             self._hold(now, event, reason)
         else:
+            self._resumable = False
             self._event(event, f"{reason} ({self.mode})", now)
 
     # ---------------------------------------------------------------------------- time
@@ -364,17 +442,33 @@ class Watchdog:
                 self._to(ACTIVE, "rearmed", "ramp done: following the brain's goals", now)
         elif mode == HOLD and now - self._hold_since >= self._relax_s:
             self.relaxes += 1
-            if self.config.relax_action == "torque_off":
-                action = "torque off (relax_action torque_off)"
-            else:
-                action = (
-                    "torque on, goals follow the measured positions: compliant (relax_action relax)"
-                )
+            action = {
+                "compliant": "torque on, the measured pose held at "
+                f"{self.config.compliant_gain:g} of the servos' stiffness (relax_action "
+                "compliant)",
+                "torque_off": "torque off (relax_action torque_off)",
+                "relax": "torque on, goals follow the measured positions: no stiffness "
+                "(relax_action relax)",
+            }[self.config.relax_action]
             self._to(
                 RELAXED,
                 "relaxed",
                 f"held {(now - self._hold_since) * 1e3:.0f} ms "
-                f"(relax_after {self.config.relax_after_ms:g} ms): {action}",
+                f"(relax_after {self.config.relax_after_ms:g} ms): {action}; enable resumes",
+                now,
+            )
+        elif (
+            mode == RELAXED
+            and self.config.torque_off_after_ms > 0.0
+            and self.config.relax_action != "torque_off"
+            and (now - self._hold_since) * 1e3 >= self.config.torque_off_after_ms
+        ):
+            self.torque_offs += 1
+            self._to(
+                INACTIVE,
+                "torque_off_timeout",
+                f"no enable {(now - self._hold_since) * 1e3:.0f} ms after the hold "
+                f"(torque_off_after {self.config.torque_off_after_ms:g} ms): torque off",
                 now,
             )
         out = self._out
@@ -390,9 +484,11 @@ class Watchdog:
         self.holds += 1
         self._hold_since = now
         self._to(HOLD, event, reason, now)
+        self._resumable = event == "watchdog_hold"
 
     def _to(self, mode: str, event: str, reason: str, now: float) -> None:
         previous, self.mode = self.mode, mode
+        self._resumable = False
         self._pending.append(Transition(event, reason, mode, previous, now))
 
     def _event(self, event: str, reason: str, now: float) -> None:

@@ -306,20 +306,25 @@ def connecting_config(
     role: str, endpoint: str, cert_dir: Path | str, password: str, lease_ms: int = 1000
 ) -> str:
     """The zenoh file of a connecting side (``brain`` or ``dashboard``): client mode (the
-    body routes between its clients), no
-    scouting, one connect endpoint, mutual TLS with its own certificate, its user name and
-    password.  It declares no access-control list: the body filters what crosses the link."""
+    body routes between its clients), no scouting, the body's ``tls/`` endpoint and its
+    QUIC-datagram companion (one group: both links open), mutual TLS with its own
+    certificate on both, its user name and password.  It declares no access-control list:
+    the body filters what crosses the link."""
     if role not in CONNECTING:
         raise ValueError(f"a connecting side is brain or dashboard, not {role!r}")
     d = str(cert_dir)
+    # the tls/ endpoint and its QUIC-datagram companion as one group: the client opens both
+    # links (state and commands go on the datagram one, docs/deploy.md "Transport")
+    group = {"strategy": "allOf", "locators": [endpoint, quic_companion(endpoint)]}
     config = {
         "mode": "client",
-        "connect": {"endpoints": [endpoint]},
+        "connect": {"endpoints": [group]},
         "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
+            "unicast": {"max_links": 2},
             "link": {
-                "protocols": ["tls"],
+                "protocols": ["tls", "quic"],
                 "tx": {"lease": lease_ms},
                 "tls": {
                     "root_ca_certificate": f"{d}/ca.pem",
@@ -337,6 +342,14 @@ def connecting_config(
         "(see docs/deploy.md)\n"
     )
     return head + json.dumps(config, indent=2) + "\n"
+
+
+def quic_companion(endpoint: str) -> str:
+    """The QUIC-datagram companion ``quic/H:P?rel=0`` of the body's ``tls/H:P`` endpoint."""
+    proto, _, address = endpoint.partition("/")
+    if proto != "tls":
+        raise ValueError(f"{endpoint!r} is not a tls/ endpoint")
+    return f"quic/{address}?rel=0"
 
 
 def _endpoint_host(address: str) -> str:
@@ -496,7 +509,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"zenoh-certs: {exc}", file=sys.stderr)
         return 2
     d = made.folder
-    print(f"wrote {d}: the body listens on {made.endpoint}, key prefix {made.prefix}")
+    print(
+        f"wrote {d}: the body listens on {made.endpoint} and {quic_companion(made.endpoint)}, "
+        f"key prefix {made.prefix}"
+    )
     print(f"  body:      {d / 'body.json5'} + ca.pem body.pem body-key.pem passwords.txt")
     print(f"  brain:     {d / 'brain.json5'} + ca.pem brain.pem brain-key.pem")
     print(f"  dashboard: {d / 'dashboard.json5'} + ca.pem dashboard.pem dashboard-key.pem")

@@ -2,13 +2,26 @@
 hand-over mailboxes, and a close that cannot hang.
 
 Defaults (see ``docs/deploy.md``): multicast and gossip scouting off, explicit endpoints only,
-the body listens on ``tcp/127.0.0.1:7447`` and the others connect to it; an endpoint on an
-unspecified address (``0.0.0.0``, ``[::]``) is refused: name the interface.  ``--zenoh-config
+the body listens on ``tcp/127.0.0.1:7447`` and the others connect to it; a listen endpoint
+beyond loopback needs the secure set (:func:`check_endpoint`), and without a zenoh file both
+sides present this account's secret (:mod:`robot_runtime.transport.local_auth`).  ``--zenoh-config
 FILE`` loads a zenoh JSON5 file (TLS, user and password, access control); the runtime still
 turns both kinds of scouting off in it.  Endpoints follow the project's precedence (command
 line > file > built-in defaults): ``--listen``/``--connect`` replace the file's, the file's
 replace the defaults (:attr:`LinkSettings.default_listen`, :attr:`LinkSettings.default_connect`),
 and a file that names no listen endpoint never gets zenoh's own default (every interface).
+
+Two links per session (``docs/deploy.md``, "Transport"): state and commands are newest-wins, so
+their publishers are best-effort (:data:`REALTIME`) and zenoh sends them on the session's
+best-effort (datagram) link; services, health, telemetry and declarations stay reliable, on the
+TCP or TLS link.  Every ``tcp/HOST:PORT`` endpoint from the command line or the defaults gets
+its *companion* ``udp/HOST:PORT``, every ``tls/HOST:PORT`` one ``quic/HOST:PORT?rel=0`` (QUIC
+datagrams: the same certificates, mutual TLS), unless :attr:`LinkSettings.best_effort_link` is
+false or the list already names a datagram endpoint; a connecting side opens both as one group
+and, when the body answers on the reliable endpoint only, falls back to it with a warning.  A
+file's endpoints are used as written (the secure set's files name both).  Zenoh retransmits
+nothing on a best-effort link: a lost datagram is one lost sample, where TCP holds every later
+one until it has retransmitted (200 ms at least on Linux).
 
 Zenoh runs callbacks on its own threads.  Ours only hand data over: a :class:`Mailbox` keeps
 the newest payload of a key (latest wins, older ones are counted as superseded), a
@@ -20,19 +33,23 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import ipaddress
 import json
-import re
+import logging
+import math
+import os
+import socket
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from robot_runtime.errors import ConfigError, LinkError
+from robot_runtime.transport import addresses, local_auth
+from robot_runtime.transport.addresses import Protection
 from robot_runtime.transport.keys import Keys
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -46,59 +63,96 @@ TX_QUEUE_BATCHES = 16
 #: How long :meth:`Link.close` waits for zenoh to close the session (s).
 CLOSE_TIMEOUT_S = 2.0
 
-_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/(.+)$")
+#: Environment variable that turns the best-effort companion link off (``0``).
+BEST_EFFORT_ENV = "ROBOT_RUNTIME_BEST_EFFORT_LINK"
+#: Keep-alive messages per lease on an idle link with a datagram companion (zenoh's default
+#: is 4: one every 250 ms with our lease).
+KEEP_ALIVES_PER_LEASE = 20
+#: Links per transport when a session has a best-effort companion (zenoh's default is 1).
+MAX_LINKS = 2
+#: How long :func:`open_session` probes a reliable endpoint before it retries without the
+#: companion (s).
+PROBE_TIMEOUT_S = 1.5
+#: The shortest time one link's handshake may take before it is tried again (ms), and the
+#: first pause before that retry (ms), when a connect group has a datagram link.
+OPEN_TIMEOUT_MIN_MS = 500
+RETRY_PERIOD_MS = 100
+
+_log = logging.getLogger(__name__)
 #: zenoh's own ``listen/endpoints`` when a file names none (every interface: never used).
 _ZENOH_DEFAULT_LISTEN = zenoh.Config().get_json("listen/endpoints")
 
 
 @dataclass(frozen=True, slots=True)
 class TrafficClass:
-    """Publisher QoS of one kind of traffic (DESIGN section 6)."""
+    """Publisher QoS of one kind of traffic (DESIGN section 6).
+
+    ``reliability`` picks the link of a session (zenoh retransmits nothing itself): best
+    effort goes on the session's datagram link when it has one, reliable on the TCP/TLS one.
+    """
 
     priority: zenoh.Priority
     congestion: zenoh.CongestionControl
     express: bool
+    reliability: zenoh.Reliability
 
 
-#: state and commands: real-time priority, dropped rather than ever blocking, sent at once.
-REALTIME = TrafficClass(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, True)
+#: state and commands: real-time priority, dropped rather than ever blocking, sent at once, on
+#: the best-effort link (newest wins: a lost sample is replaced by the next, never waited for).
+REALTIME = TrafficClass(
+    zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, True, zenoh.Reliability.BEST_EFFORT
+)
 #: telemetry rows: below the control traffic, dropped under congestion, batched.
-TELEMETRY = TrafficClass(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.DROP, False)
+TELEMETRY = TrafficClass(
+    zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.DROP, False, zenoh.Reliability.RELIABLE
+)
 #: health counters: lowest, dropped under congestion.
-HEALTH = TrafficClass(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.DROP, False)
+HEALTH = TrafficClass(
+    zenoh.Priority.DATA_LOW, zenoh.CongestionControl.DROP, False, zenoh.Reliability.RELIABLE
+)
 
 
-def check_endpoint(endpoint: str, source: str = "<command line>", key: str = "endpoint") -> str:
-    """``endpoint`` if it is ``proto/host:port`` on a named address (never ``0.0.0.0``/``[::]``).
+def check_endpoint(
+    endpoint: str,
+    source: str = "<command line>",
+    key: str = "endpoint",
+    *,
+    listening: bool | None = None,
+    protection: Protection | None = None,
+    decide: bool = True,
+) -> str:
+    """``endpoint`` if it is a well-formed zenoh endpoint that the guard lets through
+    (:mod:`robot_runtime.transport.addresses`): a host read as the OS reads it (``0``, ``0x0``
+    and ``[::ffff:0.0.0.0]`` are every interface); a listening one on loopback, on every
+    interface only with the secure set, on one named non-loopback interface with the secure
+    set or the ``ROBOT_RUNTIME_INSECURE_LAN=1`` opt-in.
+
+    Args:
+        endpoint: ``proto/host:port`` (``unixsock-stream/PATH``).
+        source, key: where it came from, for the message.
+        listening: a listening endpoint (default: ``"listen" in key``); a connecting one is
+            not resolved, and only an unspecified or multicast address is refused.
+        protection: what guards it besides its address (default: no zenoh file, the opt-in
+            from the environment).
+        decide: ``False``: parse and read the host only; whether it may listen is decided
+            later, once the zenoh file is read (:func:`build_config`).
 
     Raises:
-        ConfigError: naming the endpoint and what is wrong.
+        ConfigError: naming the endpoint, where it came from and what is wrong.
     """
-    m = _ENDPOINT.match(endpoint)
-    if m is None:
-        raise ConfigError(
-            source, key, endpoint, "not a zenoh endpoint (expected e.g. tcp/127.0.0.1:7447)"
-        )
-    proto, rest = m.groups()
-    if proto == "unixsock-stream":
-        return endpoint
-    address = rest.split("#", 1)[0]
-    host, sep, port = address.rpartition(":")
-    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ConfigError(source, key, endpoint, "needs a port 1..65535 after the last ':'")
-    host = host.strip("[]")
     try:
-        ip = ipaddress.ip_address(host)
-    except ValueError:
-        return endpoint  # a host name: resolved by zenoh
-    if ip.is_unspecified:
-        raise ConfigError(
-            source,
-            key,
-            endpoint,
-            "listens on every interface; name the one to use (127.0.0.1 on one machine, the "
-            "robot's LAN address otherwise, see docs/deploy.md)",
-        )
+        parsed = addresses.parse_endpoint(endpoint)
+        if listening is None:
+            listening = "listen" in key
+        if not listening:
+            addresses.check_connect(parsed)
+        elif not decide:
+            if parsed.proto != "unixsock-stream":
+                addresses.parse_host(parsed.host, parsed.port)
+        else:
+            addresses.check_listen(parsed, protection or Protection.defaults())
+    except addresses.AddressError as exc:
+        raise ConfigError(source, key, endpoint, str(exc)) from None
     return endpoint
 
 
@@ -120,6 +174,10 @@ class LinkSettings:
             ``(DEFAULT_ENDPOINT,)``).
         default_connect: where to connect when neither ``connect`` nor the file says (brain,
             dashboard and the service commands: ``(DEFAULT_ENDPOINT,)``).
+        best_effort_link: give each ``tcp/`` or ``tls/`` endpoint of ``listen``/``connect``
+            or of the defaults its best-effort companion (:func:`companion`); ``False``: one
+            TCP/TLS link carries everything (a file's endpoints are used as written anyway).
+            Default: :func:`best_effort_default` (``ROBOT_RUNTIME_BEST_EFFORT_LINK``).
     """
 
     listen: tuple[str, ...] = ()
@@ -129,12 +187,74 @@ class LinkSettings:
     connect_timeout_ms: int = CONNECT_TIMEOUT_MS
     default_listen: tuple[str, ...] = ()
     default_connect: tuple[str, ...] = ()
+    best_effort_link: bool = field(default_factory=lambda: best_effort_default())
 
     def __post_init__(self) -> None:
+        # with a zenoh file, whether an address beyond loopback may listen depends on the
+        # file (the secure set or not): build_config decides once it has read it
+        decide = self.config_file is None
         for e in (*self.listen, *self.default_listen):
-            check_endpoint(e, key="listen")
+            check_endpoint(e, key="listen", decide=decide)
         for e in (*self.connect, *self.default_connect):
             check_endpoint(e, key="connect")
+
+
+def best_effort_default(environ: Mapping[str, str] | None = None) -> bool:
+    """Whether sessions get their best-effort companion by default: :data:`BEST_EFFORT_ENV`
+    in ``environ`` (default ``os.environ``) is unset, empty or ``1`` (yes) or ``0`` (no).
+
+    Raises:
+        ConfigError: any other value, naming the variable.
+    """
+    value = (os.environ if environ is None else environ).get(BEST_EFFORT_ENV, "").strip()
+    if value not in ("", "0", "1"):
+        raise ConfigError(
+            "<environment>", BEST_EFFORT_ENV, value, "0 (one TCP/TLS link) or 1 (the default)"
+        )
+    return value != "0"
+
+
+def is_best_effort(endpoint: str) -> bool:
+    """Whether ``endpoint`` is a datagram link: ``udp/``, or ``quic/`` with ``rel=0``."""
+    if endpoint.startswith("udp/"):
+        return True
+    if endpoint.startswith("quic/"):
+        metadata = endpoint.partition("?")[2].partition("#")[0]
+        return "rel=0" in metadata.split(";")
+    return False
+
+
+def companion(endpoint: str) -> str | None:
+    """The best-effort companion of a reliable ``endpoint``, on the same host and port:
+    ``tcp/H:P`` -> ``udp/H:P``, ``tls/H:P`` -> ``quic/H:P?rel=0`` (QUIC datagrams, the same
+    TLS keys and mutual authentication); ``None`` for the other protocols."""
+    proto, _, rest = endpoint.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if proto == "tcp":
+        return f"udp/{address}"
+    if proto == "tls":
+        return f"quic/{address}?rel=0"
+    return None
+
+
+def _groups(endpoints: Sequence[str], protocols: Sequence[str] | None) -> list[tuple[str, ...]]:
+    """``endpoints`` each with its companion, unless one of them is already best-effort (the
+    user chose) or ``protocols`` (a file's ``transport/link/protocols``) leaves it out."""
+    if any(is_best_effort(e) for e in endpoints):
+        return [(e,) for e in endpoints]
+    groups: list[tuple[str, ...]] = []
+    for e in endpoints:
+        twin = companion(e)
+        if twin is not None and protocols is not None and twin.split("/", 1)[0] not in protocols:
+            twin = None
+        groups.append((e, twin) if twin is not None else (e,))
+    return groups
+
+
+def _primary(endpoints: Sequence[str]) -> tuple[str, ...]:
+    """``endpoints`` without the companions of the others (for messages)."""
+    twins = {companion(e) for e in endpoints}
+    return tuple(e for e in endpoints if not (is_best_effort(e) and e in twins))
 
 
 def build_config(settings: LinkSettings) -> zenoh.Config:
@@ -162,6 +282,9 @@ def build_config(settings: LinkSettings) -> zenoh.Config:
         config = zenoh.Config()
         source = "<defaults>"
         file_listens = file_connects = False
+        # this account's secret on both sides: no other local account gets a session
+        for key, value in local_auth.local_credential().zenoh_settings().items():
+            _insert(config, key, value, source)
     # command line > file > defaults
     listen: tuple[str, ...] | None = settings.listen or (
         None if file_listens else settings.default_listen
@@ -169,12 +292,35 @@ def build_config(settings: LinkSettings) -> zenoh.Config:
     connect: tuple[str, ...] | None = settings.connect or (
         None if file_connects else settings.default_connect
     )
+    protocols = json.loads(config.get_json("transport/link/protocols"))
     if listen is not None:
+        if settings.best_effort_link:
+            listen = tuple(e for g in _groups(listen, protocols) for e in g)
         _insert(config, "listen/endpoints", list(listen), source)
     if connect is not None:
-        _insert(config, "connect/endpoints", list(connect), source)
+        groups = (
+            _groups(connect, protocols) if settings.best_effort_link else [(e,) for e in connect]
+        )
+        # a client connects to the first group that answers: a reliable endpoint and its
+        # companion are one group, so it opens both links (zenoh's "allOf")
+        entries = [
+            g[0] if len(g) == 1 else {"strategy": "allOf", "locators": list(g)} for g in groups
+        ]
+        _insert(config, "connect/endpoints", entries, source)
     listens = _endpoints(config, "listen/endpoints")
     connects = _endpoints(config, "connect/endpoints")
+    if any(is_best_effort(e) for e in (*listens, *connects)):
+        # one transport per peer, with a reliable link and a best-effort one
+        links = json.loads(config.get_json("transport/unicast/max_links"))
+        if not isinstance(links, int) or links < MAX_LINKS:
+            _insert(config, "transport/unicast/max_links", MAX_LINKS, source)
+        # A session ends when its last link does.  A peer killed closes its TCP link at once,
+        # but a datagram link only notices when a send is refused (ICMP) or at the lease: an
+        # idle one sends its first keep-alive after lease / keep_alive.  More of them make
+        # the datagram link go about as fast as the TCP one (a few bytes, only when idle).
+        key = "transport/link/tx/keep_alive"
+        if config.get_json(key) == zenoh.Config().get_json(key):
+            _insert(config, key, KEEP_ALIVES_PER_LEASE, source)
     # A side that only connects is a client: the body (a peer) routes between its clients,
     # so a dashboard connected to the body sees the brain's telemetry (peers do not forward
     # each other's traffic).  A mode the file sets is kept.
@@ -189,12 +335,33 @@ def build_config(settings: LinkSettings) -> zenoh.Config:
     for priority in ("real_time", "data_high", "data", "data_low"):
         _insert(config, f"transport/link/tx/queue/size/{priority}", TX_QUEUE_BATCHES, source)
     if settings.config_file is not None:
-        _check_file_endpoints(config, source)
+        _check_file_endpoints(config, source, settings)
     # endpoints from the file (e.g. tls/ ones of a secure set) get the same bounded connect
     if connects:
         _insert(config, "connect/timeout_ms", settings.connect_timeout_ms, source)
         _insert(config, "connect/exit_on_failure", True, source)
+        if any(is_best_effort(e) for e in connects):
+            _bound_link_open(config, settings.connect_timeout_ms, source)
     return config
+
+
+def _bound_link_open(config: zenoh.Config, connect_timeout_ms: int, source: str) -> None:
+    """Retry a link whose handshake was lost within the connect timeout.
+
+    A datagram link's handshake is not retransmitted: one lost message of it waits for
+    zenoh's ``open_timeout`` (10 s), longer than the whole connect timeout, so at 10 % loss
+    most connects failed.  A third of the connect timeout per attempt (1 s: a TCP SYN
+    retransmission, a TLS handshake over a few round trips) and a quick retry give each link
+    several attempts.  Values a file sets (other than zenoh's defaults) are kept.
+    """
+    defaults = zenoh.Config()
+    key = "transport/unicast/open_timeout"
+    if config.get_json(key) == defaults.get_json(key):
+        _insert(config, key, max(OPEN_TIMEOUT_MIN_MS, connect_timeout_ms // 3), source)
+    if json.loads(config.get_json("connect/retry")) is None:
+        _insert(config, "connect/retry", {"period_init_ms": RETRY_PERIOD_MS,
+                                          "period_max_ms": RETRY_PERIOD_MS * 4,
+                                          "period_increase_factor": 2.0}, source)  # fmt: skip
 
 
 def resolved_endpoints(settings: LinkSettings) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -206,9 +373,21 @@ def resolved_endpoints(settings: LinkSettings) -> tuple[tuple[str, ...], tuple[s
     """
     config = build_config(settings)
     return (
-        tuple(_endpoints(config, "listen/endpoints")),
-        tuple(_endpoints(config, "connect/endpoints")),
+        _primary(_endpoints(config, "listen/endpoints")),
+        _primary(_endpoints(config, "connect/endpoints")),
     )
+
+
+def best_effort_endpoints(settings: LinkSettings) -> tuple[str, ...]:
+    """The datagram endpoints (listen and connect) a session of ``settings`` opens besides
+    :func:`resolved_endpoints`' (their companions, or datagram endpoints given as such).
+
+    Raises:
+        ConfigError: as :func:`build_config`.
+    """
+    config = build_config(settings)
+    found = [*_endpoints(config, "listen/endpoints"), *_endpoints(config, "connect/endpoints")]
+    return tuple(e for e in found if is_best_effort(e))
 
 
 def _insert(config: zenoh.Config, key: str, value: Any, source: str, keep: bool = False) -> None:
@@ -230,13 +409,22 @@ def _endpoints(config: zenoh.Config, key: str) -> list[str]:
     endpoints = value if isinstance(value, list) else []
     if isinstance(value, dict):  # per-mode form: {peer: [...], router: [...]}
         endpoints = [e for v in value.values() if isinstance(v, list) for e in v]
-    return [str(e) for e in endpoints]
+    flat: list[str] = []
+    for e in endpoints:  # a group: {strategy: "allOf", locators: [...]}
+        if isinstance(e, dict):
+            flat.extend(str(x) for x in e.get("locators", []))
+        else:
+            flat.append(str(e))
+    return flat
 
 
-def _check_file_endpoints(config: zenoh.Config, source: str) -> None:
-    for key in ("listen/endpoints", "connect/endpoints"):
+def _check_file_endpoints(config: zenoh.Config, source: str, settings: LinkSettings) -> None:
+    protection = Protection.of_config(config.get_json)
+    given_by_key = {"listen/endpoints": settings.listen, "connect/endpoints": settings.connect}
+    for key, given in given_by_key.items():
         for e in _endpoints(config, key):
-            check_endpoint(e, source, key)
+            where = "<command line>" if e in given else source
+            check_endpoint(e, where, key, protection=protection)
 
 
 def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
@@ -253,7 +441,19 @@ def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
     except Exception as exc:
         words = str(exc).split(" at /", 1)[0]
         if connect and "Unable to connect" in words:
-            where = ", ".join(connect)
+            reliable = replace(settings, best_effort_link=False)
+            plain = _endpoints(build_config(reliable), "connect/endpoints")
+            if plain != connect and _answers(plain):
+                # the body listens on the reliable endpoint only (an older body, or its
+                # companion turned off): one link then carries everything
+                _log.warning(
+                    "%s: %s answers but not its best-effort companion; state and commands "
+                    "go over it too (a lost segment then waits for TCP's retransmission)",
+                    who,
+                    ", ".join(plain),
+                )
+                return open_session(reliable, who)
+            where = ", ".join(_primary(connect))
             hint = "is the body running and listening on it?"
             if any(e.startswith("tls/") for e in connect):
                 hint += " does the body accept our certificate, user and password?"
@@ -263,6 +463,21 @@ def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
             ) from None
         where = ", ".join(_endpoints(config, "listen/endpoints") or connect) or "zenoh"
         raise LinkError(where, f"{who}: zenoh could not open the session: {words}") from None
+
+
+def _answers(endpoints: Sequence[str]) -> bool:
+    """Whether a TCP connection to one of the ``tcp/``/``tls/`` ``endpoints`` is accepted within
+    :data:`PROBE_TIMEOUT_S` (closed at once)."""
+    for e in endpoints:
+        if not e.startswith(("tcp/", "tls/")):
+            continue
+        try:
+            parsed = addresses.parse_endpoint(e)
+            with socket.create_connection((parsed.host, parsed.port), PROBE_TIMEOUT_S):
+                return True
+        except (addresses.AddressError, OSError):
+            continue
+    return False
 
 
 class Mailbox:
@@ -381,6 +596,8 @@ class Link:
         listening: the endpoints it listens on, after the command line > file > defaults
             precedence.
         connecting: the endpoints it connects to, likewise.
+        best_effort: the datagram endpoints it asks for besides (:func:`best_effort_endpoints`;
+            a connect that fell back to the reliable link alone has none in fact).
     """
 
     def __init__(self, settings: LinkSettings, keys: Keys, who: str) -> None:
@@ -388,6 +605,7 @@ class Link:
         self.keys = keys
         self.who = who
         self.listening, self.connecting = resolved_endpoints(settings)
+        self.best_effort = best_effort_endpoints(settings)
         self.session = open_session(settings, who)
         self._declared: list[Any] = []
         self._closed = False
@@ -401,6 +619,7 @@ class Link:
             priority=traffic.priority,
             congestion_control=traffic.congestion,
             express=traffic.express,
+            reliability=traffic.reliability,
         )
         self._declared.append(pub)
         return pub
@@ -475,25 +694,55 @@ class Link:
         )
         self._declared.append(sub)
 
+    def datagram_links(self) -> list[str]:
+        """The far ends (``udp/H:P``, ``quic/H:P``) of the session's best-effort links now:
+        empty when state and commands go over the reliable link (no companion, a body
+        without one, or a datagram link that died while the reliable one lived on: zenoh
+        does not reopen it until the session reconnects)."""
+        try:
+            links = list(self.session.info.links())
+        except Exception:  # a closing session
+            return []
+        return [str(k.dst) for k in links if k.reliability == zenoh.Reliability.BEST_EFFORT]
+
     def present(self, key: str, timeout_s: float = 1.0) -> list[str]:
         """Keys of the liveliness tokens matching ``key`` alive now."""
         replies = self.session.liveliness().get(key, timeout=timeout_s)
         return [str(r.ok.key_expr) for r in replies if r.ok is not None]
 
     def call(
-        self, name: str, args: str = "", timeout_s: float = 2.0, keys: Keys | None = None
+        self,
+        name: str,
+        args: str = "",
+        timeout_s: float = 2.0,
+        keys: Keys | None = None,
+        *,
+        deadline_s: float = math.nan,
     ) -> tuple[bool, str]:
         """Call service ``name`` of the robot (of ``keys``, default this link's); returns
         (ok, words).
+
+        The call carries its deadline (docs/protocol.md, "Service calls"): the budget
+        ``timeout_s`` from the body's receipt, and ``deadline_s``, the latest time the body
+        may execute it on the body's own monotonic clock (s), when the caller knows that
+        clock (:meth:`robot_runtime.remote.brain_node.StateFeed.body_clock`); NaN: not known.
+        The body drops a call it takes past either and logs ``service_late``.
 
         Raises:
             LinkError: no body answered within ``timeout_s`` (or its reply was malformed).
         """
         from robot_runtime.errors import MessageError
-        from robot_runtime.transport.messages import decode_ack, encode_request
+        from robot_runtime.transport.messages import MAX_TTL_MS, decode_ack, encode_request
 
         key = (keys or self.keys).service(name)
-        replies = self.session.get(key, payload=encode_request(args), timeout=timeout_s)
+        ttl_ms = min(max(timeout_s * 1e3, 1.0), MAX_TTL_MS)
+        try:
+            payload = encode_request(
+                args, 0, time.monotonic(), deadline_s=deadline_s, ttl_ms=ttl_ms
+            )
+        except MessageError as exc:
+            raise LinkError(key, f"bad call: {exc}") from None
+        replies = self.session.get(key, payload=payload, timeout=timeout_s)
         for reply in replies:
             if reply.ok is None:
                 err = reply.err.payload.to_bytes().decode("utf-8", "replace") if reply.err else ""

@@ -5,7 +5,7 @@ Every message is a 20-byte header and a fixed little-endian body::
     offset size  field
     0      2     magic  b"RR"
     2      1     schema (STATE 1, COMMAND 2, TELEMETRY 3, HEALTH 4, ACK 5, REQUEST 6)
-    3      1     version of that schema's body (all 1 today)
+    3      1     version of that schema's body (1; REQUEST 2: it carries its deadline)
     4      2     flags (bit 0: STATE carries a simulator truth block; any other bit is unknown)
     6      2     count: joints (STATE, COMMAND), values (TELEMETRY, HEALTH), bytes (ACK, REQUEST)
     8      4     seq: the sender's sequence number of this key (wraps at 2**32)
@@ -50,6 +50,8 @@ SCHEMA_NAMES = {
     REQUEST: "request",
 }
 VERSION = 1
+#: REQUEST's version: 2 carries the call's deadline (1, without one, is still read).
+REQUEST_VERSION = 2
 FLAG_TRUTH = 0x0001
 
 #: Most joints a STATE or COMMAND may carry; most values of TELEMETRY; most text bytes.
@@ -72,6 +74,10 @@ _TRUTH = struct.Struct("<11dBB62s")
 _COMMAND_FIXED = struct.Struct("<IId")
 _TELEMETRY_FIXED = struct.Struct("<II")
 _ACK_FIXED = struct.Struct("<BBH")
+#: REQUEST version 2, after the ok/reserved bytes: deadline on the body's clock (s), budget (ms)
+_DEADLINE = struct.Struct("<dd")
+#: Longest budget a call may carry (ms): ten minutes.
+MAX_TTL_MS = 600_000.0
 
 LIFECYCLES = ("unconfigured", "inactive", "active", "fault")
 
@@ -105,7 +111,9 @@ class Header:
     stamp: float
 
 
-def _header(buf: bytes | bytearray | memoryview, schema: int) -> Header:
+def _header(
+    buf: bytes | bytearray | memoryview, schema: int, versions: tuple[int, ...] = (VERSION,)
+) -> Header:
     if len(buf) < HEADER_SIZE:
         raise MessageError(f"{len(buf)} bytes: shorter than the {HEADER_SIZE}-byte header")
     magic, got_schema, version, flags, count, seq, stamp = HEADER.unpack_from(buf, 0)
@@ -114,9 +122,10 @@ def _header(buf: bytes | bytearray | memoryview, schema: int) -> Header:
     if got_schema != schema:
         name = SCHEMA_NAMES.get(got_schema, f"unknown schema {got_schema}")
         raise MessageError(f"a {name} message where a {SCHEMA_NAMES[schema]} was expected")
-    if version != VERSION:
+    if version not in versions:
         raise MessageError(
-            f"{SCHEMA_NAMES[schema]} version {version}; this build reads version {VERSION}"
+            f"{SCHEMA_NAMES[schema]} version {version}; this build reads version "
+            + " or ".join(str(v) for v in versions)
         )
     return Header(got_schema, version, flags, count, seq, stamp)
 
@@ -511,28 +520,43 @@ def decode_health(buf: bytes | bytearray | memoryview) -> tuple[Header, str, str
 # ------------------------------------------------------------------------ ACK and REQUEST
 
 
-def _encode_text(schema: int, ok: bool, text: str, seq: int, stamp: float) -> bytes:
+def _encode_text(
+    schema: int,
+    ok: bool,
+    text: str,
+    seq: int,
+    stamp: float,
+    deadline: tuple[float, float] | None = None,
+) -> bytes:
     data = text.encode("utf-8")
     if len(data) > MAX_TEXT:
         data = _utf8_prefix(text, MAX_TEXT - 3) + b"..."
-    buf = bytearray(HEADER_SIZE + _ACK_FIXED.size + len(data))
-    HEADER.pack_into(buf, 0, MAGIC, schema, VERSION, 0, len(data), seq & 0xFFFFFFFF, stamp)
+    extra = 0 if deadline is None else _DEADLINE.size
+    version = VERSION if deadline is None else REQUEST_VERSION
+    off = HEADER_SIZE + _ACK_FIXED.size
+    buf = bytearray(off + extra + len(data))
+    HEADER.pack_into(buf, 0, MAGIC, schema, version, 0, len(data), seq & 0xFFFFFFFF, stamp)
     _ACK_FIXED.pack_into(buf, HEADER_SIZE, 1 if ok else 0, 0, 0)
-    buf[HEADER_SIZE + _ACK_FIXED.size :] = data
+    if deadline is not None:
+        _DEADLINE.pack_into(buf, off, *deadline)
+    buf[off + extra :] = data
     return bytes(buf)
 
 
-def _decode_text(buf: bytes | bytearray | memoryview, schema: int) -> tuple[Header, bool, str]:
-    h = _header(buf, schema)
+def _decode_text(
+    buf: bytes | bytearray | memoryview, schema: int, versions: tuple[int, ...] = (VERSION,)
+) -> tuple[Header, bool, str]:
+    h = _header(buf, schema, versions)
     _expect_no_flags(h)
     if h.count > MAX_TEXT:
         raise MessageError(f"{SCHEMA_NAMES[schema]}: {h.count} text bytes; at most {MAX_TEXT}")
-    _expect_size(buf, HEADER_SIZE + _ACK_FIXED.size + h.count, SCHEMA_NAMES[schema])
+    off = HEADER_SIZE + _ACK_FIXED.size + (_DEADLINE.size if h.version == 2 else 0)
+    _expect_size(buf, off + h.count, SCHEMA_NAMES[schema])
     ok, _, _ = _ACK_FIXED.unpack_from(buf, HEADER_SIZE)
     if ok > 1:
         raise MessageError(f"{SCHEMA_NAMES[schema]}: ok flag {ok}")
     try:
-        text = bytes(buf[HEADER_SIZE + _ACK_FIXED.size :]).decode("utf-8")
+        text = bytes(buf[off:]).decode("utf-8")
     except UnicodeDecodeError as exc:
         raise MessageError(f"{SCHEMA_NAMES[schema]}: text is not UTF-8: {exc}") from None
     return h, bool(ok), text
@@ -563,16 +587,84 @@ def ack_words(text: str) -> str:
     return words
 
 
-def encode_request(args: str = "", seq: int = 0, stamp: float = 0.0) -> bytes:
-    """A service call's payload: arguments as text (a JSON object, or empty)."""
-    return _encode_text(REQUEST, True, args, seq, stamp)
+@dataclass(frozen=True, slots=True)
+class Request:
+    """A decoded service call (REQUEST).
+
+    Attributes:
+        header: its header (``stamp``: the caller's monotonic clock when it sent, s).
+        text: the arguments (a JSON object, or empty).
+        deadline_s: the latest time the body may execute it, on the body's monotonic clock
+            (s), as the caller estimated it from STATE stamps; NaN: not given.
+        ttl_ms: the caller's budget from the body's receipt (ms); NaN: not given (a
+            version 1 REQUEST gives neither: it never expires).
+    """
+
+    header: Header
+    text: str
+    deadline_s: float = math.nan
+    ttl_ms: float = math.nan
+
+    def late_by_s(self, now: float, received_s: float) -> float:
+        """How late (s, > 0) a call taken at ``now`` is, the body having received it at
+        ``received_s`` (both the body's monotonic clock); <= 0 or NaN: in time."""
+        late = math.nan
+        if math.isfinite(self.deadline_s):
+            late = now - self.deadline_s
+        if math.isfinite(self.ttl_ms):
+            by_ttl = now - (received_s + self.ttl_ms * 1e-3)
+            late = by_ttl if not math.isfinite(late) else max(late, by_ttl)
+        return late
+
+
+def encode_request(
+    args: str = "",
+    seq: int = 0,
+    stamp: float = 0.0,
+    *,
+    deadline_s: float = math.nan,
+    ttl_ms: float = math.nan,
+) -> bytes:
+    """A service call's payload (REQUEST version 2): arguments as text (a JSON object, or
+    empty), the deadline on the body's clock (s) and the budget from its receipt (ms), each
+    NaN when not known (see :class:`Request`).
+
+    Raises:
+        MessageError: a deadline or budget that is infinite, or a budget out of
+            (0, :data:`MAX_TTL_MS`].
+    """
+    _check_deadline(deadline_s, ttl_ms)
+    return _encode_text(REQUEST, True, args, seq, stamp, (deadline_s, ttl_ms))
+
+
+def _check_deadline(deadline_s: float, ttl_ms: float) -> None:
+    if math.isinf(deadline_s):
+        raise MessageError(f"request: deadline_s {deadline_s} is not finite (NaN: none)")
+    if not math.isnan(ttl_ms) and not 0.0 < ttl_ms <= MAX_TTL_MS:
+        raise MessageError(f"request: ttl_ms {ttl_ms} out of (0, {MAX_TTL_MS:g}] (NaN: none)")
+
+
+def decode_call(buf: bytes | bytearray | memoryview) -> Request:
+    """A REQUEST of version 2 (with its deadline) or 1 (without: it never expires).
+
+    Raises:
+        MessageError: as :func:`decode_ack`, another version, or a deadline that is infinite
+            or a budget out of (0, :data:`MAX_TTL_MS`] ms.
+    """
+    h, _ok, text = _decode_text(buf, REQUEST, (REQUEST_VERSION, 1))
+    if h.version == 1:
+        return Request(h, text)
+    deadline_s, ttl_ms = _DEADLINE.unpack_from(buf, HEADER_SIZE + _ACK_FIXED.size)
+    _check_deadline(deadline_s, ttl_ms)
+    return Request(h, text, deadline_s, ttl_ms)
 
 
 def decode_request(buf: bytes | bytearray | memoryview) -> tuple[Header, str]:
-    """Header and argument text of a REQUEST.
+    """Header and argument text of a REQUEST (version 2 or 1; :func:`decode_call` gives the
+    deadline too).
 
     Raises:
-        MessageError: as :func:`decode_ack`.
+        MessageError: as :func:`decode_call`.
     """
-    h, _ok, text = _decode_text(buf, REQUEST)
-    return h, text
+    req = decode_call(buf)
+    return req.header, req.text

@@ -18,6 +18,10 @@ named by the hosts, e.g. ``brain>body``) applies, in this order:
    before it in its direction (a FIFO: jitter only stretches gaps); with ``reorder`` true each
    frame keeps its own draw, so frames can arrive out of order.
 
+With ``only`` set to ``"tcp"`` or ``"udp"``, all of the above (outage included) applies to the
+IPv4 frames of that protocol only; every other frame of the direction crosses at once, unimpaired
+(it counts in ``bypassed``).
+
 Control: a unix stream socket (a path, so the test process in another namespace reaches it).
 One JSON object a line in, one JSON object a line out, ``{"ok": true, ...}`` or ``{"ok": false,
 "error": "..."}``. Operations (``dir`` is ``SRC>DST``, either side may be ``*``; default ``*``,
@@ -25,7 +29,8 @@ every direction):
 
 - ``{"op": "ping"}``: ``now`` (CLOCK_MONOTONIC, s), the ports and directions;
 - ``{"op": "set", "dir": D, "delay_ms": 20, "jitter_ms": 5, "reorder": false, "loss": 0.1,
-  "burst": {"enter": 0.02, "leave": 0.25} | null}``: change only the keys given;
+  "burst": {"enter": 0.02, "leave": 0.25} | null, "only": "tcp" | "udp" | null}``: change only
+  the keys given;
 - ``{"op": "reset", "dir": D}``: no impairment (outage ended too);
 - ``{"op": "outage", "dir": D, "ms": 500}``: link down from now for ``ms``; replies ``start``,
   ``end`` (CLOCK_MONOTONIC, s). ``{"op": "up", "dir": D}`` ends it early;
@@ -71,6 +76,15 @@ MAX_FRAME = 65536
 #: Frames read from one port per wake-up before the others get their turn.
 BATCH = 64
 SOCKET_BUFFER = 4 * 1024 * 1024
+#: IPv4 protocol numbers of the protocols ``only`` may name.
+IP_PROTOCOLS = {"tcp": 6, "udp": 17}
+
+
+def ip_protocol(frame: bytes) -> int | None:
+    """The IPv4 protocol number of an Ethernet ``frame``, or ``None`` (not IPv4)."""
+    if len(frame) < 24 or frame[12:14] != b"\x08\x00":
+        return None
+    return frame[23]
 
 
 class BridgeError(RuntimeError):
@@ -96,6 +110,8 @@ class Impairment:
     reorder: bool = False
     loss: float = 0.0
     burst: Burst | None = None
+    #: impair only the IPv4 frames of this protocol ("tcp", "udp"); None: every frame
+    only: str | None = None
 
 
 @dataclass
@@ -113,6 +129,7 @@ class Counters:
     send_errors: int = 0
     queued: int = 0
     max_queued: int = 0
+    bypassed: int = 0
 
 
 @dataclass
@@ -185,6 +202,12 @@ def apply_settings(imp: Impairment, request: dict[str, Any]) -> None:
             new.reorder = value
         elif key == "burst":
             new.burst = _burst(value)
+        elif key == "only":
+            if value not in (None, *IP_PROTOCOLS):
+                raise BridgeError(
+                    f"only: {value!r} is not one of {', '.join(IP_PROTOCOLS)} or null"
+                )
+            new.only = value
         else:
             raise BridgeError(f"unknown setting {key!r}")
     for f in fields(Impairment):
@@ -288,9 +311,15 @@ class Bridge:
                 key = (port, out)
                 d = self.dirs[key]
                 d.counters.received += 1
+                imp = d.impairment
+                if imp.only is not None and ip_protocol(frame) != IP_PROTOCOLS[imp.only]:
+                    d.counters.bypassed += 1
+                    self.seq += 1
+                    heapq.heappush(self.line, (now, self.seq, key, frame))
+                    d.counters.queued += 1
+                    continue
                 if not self._admit(d, now):
                     continue
-                imp = d.impairment
                 hold = imp.delay_ms
                 if imp.jitter_ms:
                     hold += self.rng.uniform(-imp.jitter_ms, imp.jitter_ms)

@@ -336,6 +336,9 @@ class Netlab:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
         env["PYTHONUNBUFFERED"] = "1"
+        # the lab's 10.77.0.x addresses are a LAN: plain tcp/ on them needs the explicit opt-in
+        # (docs/deploy.md, "Addresses"); a test of the guard itself passes extra={...: "0"}
+        env["ROBOT_RUNTIME_INSECURE_LAN"] = "1"
         env.update(extra or {})
         return env
 
