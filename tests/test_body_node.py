@@ -870,10 +870,16 @@ def test_body_process_with_a_killed_stopped_and_restarted_brain(tmp_path: Path) 
         b2 = brain(-0.15)
         status = json.loads(client.call("status", timeout_s=5.0)[1])
         ignored = status["counters"]["command_ignored"]
-        time.sleep(0.3)
-        status = json.loads(client.call("status", timeout_s=5.0)[1])
+
+        def ignoring() -> bool:
+            # the new brain's commands reach the body once its session's routes are up (a
+            # loaded machine, the newest zenoh: more than the 0.3 s this once waited)
+            nonlocal status
+            status = json.loads(client.call("status", timeout_s=5.0)[1])
+            return bool(status["counters"]["command_ignored"] > ignored + 20)
+
+        wait_for(ignoring, 5.0, "the restarted brain's commands, ignored")
         assert status["mode"] == "relaxed"
-        assert status["counters"]["command_ignored"] > ignored + 20
         states.drain()
         time.sleep(0.1)
         before = [s for _, s in (m.decode_state(p, N) for p, _ in states.drain())]

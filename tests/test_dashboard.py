@@ -31,7 +31,6 @@ from robot_runtime.errors import ConfigError as ConfigErrorT  # noqa: E402
 from robot_runtime.loop import trace_columns  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-RERUN = ROOT / ".venv" / "bin" / "rerun"
 DESC = load_description("small14")
 COLUMNS = trace_columns(DESC.joint_names)
 SIM_S = 30.0
@@ -55,8 +54,10 @@ def _rows_by_entity(path: Path) -> tuple[dict[str, int], dict[str, int], dict[st
 
 
 def _verify(path: Path) -> None:
-    exe = str(RERUN) if RERUN.exists() else "rerun"
-    done = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True)
+    from robot_runtime.dashboard.app import rerun_command
+
+    cmd = [*rerun_command(), "rrd", "verify", str(path)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
 
 
