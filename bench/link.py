@@ -73,6 +73,11 @@ Measurements, rows of two tables:
     brain and this observer; its intervals over 1.5 periods are the machine's floor under
     the body's late cycles (descheduling the code cannot prevent).
 
+Issue 13's two targets close the ratio table: the through-brain round trip (``est.``, p50)
+over the raw round trip (the two legs with no brain between) plus the brain's tick compute
+(p50), target <= 1.2; and the body's late cycles over the bare timer's, as ``(late + 1) /
+(peer late + 1)`` so that two clean runs read 1.0, target <= 1.1.
+
 The machine is shared and noisy: compare rows measured in one run.  With defaults the whole
 bench takes about 90 s.
 
@@ -112,6 +117,7 @@ from numpy.typing import NDArray
 
 from robot_runtime.errors import LinkError, MessageError
 from robot_runtime.remote.brain_cli import BodyProcess
+from robot_runtime.remote.watchdog import WatchdogConfig
 from robot_runtime.scenario import load_scenario
 from robot_runtime.transport import messages as msg
 from robot_runtime.transport.keys import Keys
@@ -134,13 +140,19 @@ HEALTH_PERIOD_S = 0.2
 TARGET_RATIO_P50 = 1.5
 #: A body cycle whose period exceeds this many control periods is a deadline miss.
 LATE_FACTOR = 1.5
-#: The body's command watchdog timeout in this bench (ms; the body's default is 100): this
-#: host stalls every process for about 100 ms every few tens of seconds (seen in the raw
-#: ping-pong too), and with 100 ms the body's watchdog then holds the robot and ends the
-#: loop; the stalls stay counted as misses, and those the default would have held at too.
+#: The body's command watchdog timeout in this bench (ms; the body's default is
+#: ``DEFAULT_CMD_TIMEOUT_MS``): this host stalls every process for 100 ms or more every few
+#: tens of seconds (seen in the raw ping-pong too); a hold there would count as a gap of the
+#: brain's control, not a late cycle.  The stalls stay counted as misses, and those the
+#: default would have held at too.
 CMD_TIMEOUT_MS = 1000.0
 #: The body's default command watchdog timeout (ms).
-DEFAULT_CMD_TIMEOUT_MS = 100.0
+DEFAULT_CMD_TIMEOUT_MS = WatchdogConfig().cmd_timeout_ms
+#: Issue 13's targets: body late cycles over the bare timer's (``(late + 1) / (peer late +
+#: 1)``, so two clean runs read 1.0), and the through-brain round trip over the raw one (the
+#: two legs without a brain) plus the brain's tick compute, both at p50.
+TARGET_LATE_OVER_PEER = 1.1
+TARGET_RTT_OVER_LEGS = 1.2
 #: Target of every deadline-miss fraction of the split loop.
 TARGET_MISS_FRACTION = 0.001
 _PING = struct.Struct("<I")  # the ping's number, first in both payloads
@@ -734,6 +746,23 @@ def ratio_figures(
         rows.append((f"p{q} est. / raw paced like the loop", _fmt(ratio, 2), "(reading)"))
     legs = (_p(est, 50) - resp) / r50
     rows.append(("p50 est. without the brain response (legs only)", _fmt(legs, 2), "(reading)"))
+    # issue 13: the round trip through the brain over its parts measured apart
+    parts = r50 + fig.tick_ms[0]
+    ratio = _p(est, 50) / parts
+    ok = "OK" if ratio <= TARGET_RTT_OVER_LEGS else "MISSED"
+    rows.append(
+        (f"p50 est. / (raw {_fmt(r50)} + brain tick compute {_fmt(fig.tick_ms[0])} ms)",
+         _fmt(ratio, 2), f"<= {TARGET_RTT_OVER_LEGS:g}  {ok}")
+    )  # fmt: skip
+    late = fig.misses[0].count
+    peer = fig.misses[-1].count
+    if fig.misses[0].of and fig.misses[-1].of:
+        ratio = (late + 1) / (peer + 1)
+        ok = "OK" if ratio <= TARGET_LATE_OVER_PEER else "MISSED"
+        rows.append(
+            (f"body late cycles / bare timer's, (late + 1) / (peer + 1): ({late} + 1) / "
+             f"({peer} + 1)", _fmt(ratio, 2), f"<= {TARGET_LATE_OVER_PEER:g}  {ok}")
+        )  # fmt: skip
     return lines, rows
 
 

@@ -128,7 +128,8 @@ def _parser() -> argparse.ArgumentParser:
         "--state-timeout-ms",
         type=_positive_ms,
         metavar="MS",
-        help="with --split: the brain's limit on the body's silence (default 300 ms)",
+        help="with --split: the brain's limit on the body's silence (default: the body's "
+        "watchdog + 2 x round trip + 50 ms, 300 ms on one host)",
     )
 
     emu = sub.add_parser(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -27,10 +28,12 @@ from robot_runtime.errors import LinkError, MessageError
 from robot_runtime.model.sagittal import SagittalModel
 from robot_runtime.remote.brain_cli import free_port
 from robot_runtime.remote.brain_node import (
+    DERIVED,
     BrainResult,
     BrainSettings,
     LinkStats,
     StateFeed,
+    derive_timeouts,
     run_brain,
 )
 from robot_runtime.transport import messages as msg
@@ -138,9 +141,16 @@ class FakeBody:
             elif call.name in ("disable", "estop"):
                 self.mode = "inactive" if call.name == "disable" else "estop"
             elif call.name == "status":
+                wd_ms = self.script.get("watchdog_ms")  # (cmd_timeout_ms, relax_after_ms)
+                watchdog = (
+                    {"cmd_timeout_ms": wd_ms, "relax_after_ms": self.script["relax_ms"]}
+                    if isinstance(wd_ms, float)
+                    else None
+                )
                 text = json.dumps(
                     {
                         "mode": self.mode,
+                        **({"watchdog": watchdog} if watchdog else {}),
                         "events": [
                             {
                                 "event": "hold",
@@ -231,6 +241,7 @@ def _brain(
     enable: bool = True,
     reports: list[tuple[float, str]] | None = None,
     state_timeout_s: float = 1.0,
+    derive: tuple[str, ...] = (),
 ) -> BrainResult:
     """A brain run against the fake body.  ``state_timeout_s`` is 1 s unless a test is about
     it (default 0.15 s): this process runs the fake body and the brain, and a stall of the
@@ -248,7 +259,7 @@ def _brain(
         duration_s,
         DT,
         enable=enable,
-        settings=BrainSettings(state_timeout_s=state_timeout_s),
+        settings=BrainSettings(state_timeout_s=state_timeout_s, derive=derive),
         on_report=report,
     )
 
@@ -391,6 +402,54 @@ def test_a_hung_body_is_reported_after_the_state_timeout(
     assert "estop_not_sent" in names and "estop_not_delivered" not in names
     assert fake.mode != "estop"
     assert out.stats.outages == 1 and out.stats.outages_resumed == 0
+
+
+def test_the_timeouts_are_derived_from_the_bodys_watchdog_and_the_round_trip(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    """A body whose watchdog holds after 400 ms and relaxes after 2 s: the brain's state
+    timeout follows it (400 ms + 2 round trips + 50 ms, not the 1 s given) and so does the
+    hang's report; the event says what was derived from what."""
+    fake = _fake(q0, hang_after=0.4, watchdog_ms=400.0, relax_ms=2000.0)
+    reports: list[tuple[float, str]] = []
+    try:
+        out = _brain(
+            small14, params, fake.endpoint, duration_s=5.0, reports=reports,
+            state_timeout_s=1.0, derive=DERIVED,
+        )  # fmt: skip
+    finally:
+        fake.close()
+    line = next(e[2] for e in out.result.events if e[1] == "timeouts")
+    m = re.search(r"round trip ([\d.]+) ms: state timeout (\d+) ms", line)
+    assert m is not None, line
+    rtt_ms, limit_ms = float(m[1]), int(m[2])
+    assert 0.0 < rtt_ms < 200.0
+    assert limit_ms == round(400.0 + 2.0 * rtt_ms + 50.0), line
+    assert "ride-through 2000 ms" in line and "service timeout 1000 ms" in line, line
+    # the hang is reported with the derived limit, after the derived ride-through (2 s)
+    assert reports and f"(limit {limit_ms} ms)" in reports[0][1], reports
+    assert fake.stopped_s is not None
+    assert reports[0][0] - fake.stopped_s > 2.0
+
+
+def test_derived_timeouts_follow_their_rules_and_keep_what_was_given() -> None:
+    given = BrainSettings(state_timeout_s=0.7, derive=("ride_through_s", "service_timeout_s"))
+    wd = {"cmd_timeout_ms": 250.0, "relax_after_ms": 1500.0}
+    out, line = derive_timeouts(given, wd, 0.2)
+    assert out.state_timeout_s == 0.7  # given: kept
+    assert out.ride_through_s == 1.5
+    assert out.service_timeout_s == pytest.approx(2.0 * (0.2 + 2.0 * 0.2))  # over the floor
+    assert "state timeout" not in line and "ride-through 1500 ms" in line
+    out, _ = derive_timeouts(BrainSettings(derive=DERIVED), wd, 0.001)
+    assert out.state_timeout_s == pytest.approx(0.25 + 0.002 + 0.05)
+    assert out.service_timeout_s == 1.0  # the floor
+    # a body that does not give its watchdog (or gives nonsense) keeps the fallbacks
+    for said in (None, {}, {"cmd_timeout_ms": "fast", "relax_after_ms": math.nan}):
+        out, line = derive_timeouts(BrainSettings(derive=DERIVED), said, math.nan)
+        assert (out.state_timeout_s, out.ride_through_s) == (0.3, 1.0), said
+        assert "no round trip" in line
+    with pytest.raises(ValueError, match="unknown rate_floor"):
+        BrainSettings(derive=("rate_floor",))
 
 
 def test_a_short_outage_of_the_body_is_ridden_through_without_an_estop(

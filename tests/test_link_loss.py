@@ -38,7 +38,7 @@ from robot_runtime.transport.link import (
     companion,
     resolved_endpoints,
 )
-from tests.netlab import Netlab, Proc, root_problem
+from tests.netlab import Netlab, Proc, require_root
 
 pytestmark = pytest.mark.slow
 
@@ -104,24 +104,16 @@ with Link(LinkSettings(connect=(sys.argv[1],)), Keys.for_robot("small14", None),
 """
 
 
-def _require_root() -> None:
-    problem = root_problem()
-    if problem:
-        pytest.fail(problem, pytrace=False)
-
-
 @pytest.fixture(scope="module")
 def lab() -> Iterator[Netlab]:
-    _require_root()
+    require_root()
     with Netlab(("body", "brain"), seed=13) as lab:
         yield lab
 
 
 @pytest.fixture
 def link(lab: Netlab) -> Netlab:
-    lab.bridge.reset()
-    lab.bridge.clear()
-    return lab
+    return lab.clean_link()
 
 
 def _cli(lab: Netlab) -> list[str]:

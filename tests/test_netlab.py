@@ -31,7 +31,7 @@ from typing import Any
 
 import pytest
 
-from tests.netlab import BridgeError, Netlab, NetlabError, namespaces, root_problem
+from tests.netlab import BridgeError, Netlab, NetlabError, namespaces, require_root
 from tests.netlab.hosts import REPO, Proc, sweep_stale
 
 ECHO_PORT = 9000
@@ -39,15 +39,9 @@ SINK_PORT = 9001
 ZENOH_PORT = 7447
 
 
-def _require_root() -> None:
-    problem = root_problem()
-    if problem:
-        pytest.fail(problem, pytrace=False)
-
-
 @pytest.fixture(scope="module")
 def lab() -> Iterator[Netlab]:
-    _require_root()
+    require_root()
     with Netlab(("body", "brain"), seed=7) as lab:
         lab.spawn("body", [lab.python, "-m", "tests.netlab.tools", "udp-echo",
                            "--bind", f"{lab.address('body')}:{ECHO_PORT}"],
@@ -58,9 +52,7 @@ def lab() -> Iterator[Netlab]:
 @pytest.fixture
 def link(lab: Netlab) -> Netlab:
     """The module's lab with a clean link and zeroed counters."""
-    lab.bridge.reset()
-    lab.bridge.clear()
-    return lab
+    return lab.clean_link()
 
 
 @dataclass
@@ -251,7 +243,7 @@ def test_the_bridge_refuses_bad_requests_and_changes_nothing(link: Netlab) -> No
 
 
 def test_a_third_host_gets_only_its_own_frames() -> None:
-    _require_root()
+    require_root()
     with Netlab(("body", "brain", "dash"), seed=3) as lab:
         assert lab.address("dash") == "10.77.0.3"
         lab.spawn("body", [lab.python, "-m", "tests.netlab.tools", "udp-echo",
@@ -286,7 +278,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_a_lab_removes_its_namespaces_links_and_processes() -> None:
-    _require_root()
+    require_root()
     # a namespace left by a run whose process is gone is swept by the next lab
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
@@ -309,7 +301,7 @@ def test_a_lab_removes_its_namespaces_links_and_processes() -> None:
 
 
 def test_a_lab_that_fails_to_start_leaves_nothing() -> None:
-    _require_root()
+    require_root()
     lab = Netlab(python="/nonexistent/python")
     with pytest.raises(NetlabError, match="nonexistent"):
         lab.__enter__()
@@ -318,7 +310,7 @@ def test_a_lab_that_fails_to_start_leaves_nothing() -> None:
 
 
 def test_a_lab_left_open_is_removed_at_exit() -> None:
-    _require_root()
+    require_root()
     script = textwrap.dedent("""
         import json
         from tests.netlab import Netlab
@@ -334,7 +326,7 @@ def test_a_lab_left_open_is_removed_at_exit() -> None:
 
 
 def test_a_killed_run_leaves_no_process_and_its_namespaces_are_swept() -> None:
-    _require_root()
+    require_root()
     script = textwrap.dedent("""
         import json, time
         from tests.netlab import Netlab

@@ -114,16 +114,18 @@ def add_brain_arguments(p: argparse.ArgumentParser) -> None:
         "--state-timeout-ms",
         type=positive_ms,
         metavar="MS",
-        help="no STATE for this long and the brain stops commanding (default 300 ms; a killed "
-        "body is noticed at once by its presence token)",
+        help="no STATE for this long and the brain stops commanding (default: the body's "
+        "watchdog + 2 x the round trip measured at connect + 50 ms, 300 ms on one host; a "
+        "killed body is noticed at once by its presence token)",
     )
     p.add_argument(
         "--ride-through-ms",
         type=non_negative,
         metavar="MS",
         help="after a state timeout, wait this long for STATE before the body counts as lost; "
-        "also how long a body in hold is commanded on so that it resumes (default 1000; 0: "
-        "end the run at once). The brain never e-stops a body it lost: its watchdog holds",
+        "also how long a body in hold is commanded on so that it resumes (default: the "
+        "body's relax_after_ms, 1000 by default; 0: end the run at once). The brain never "
+        "e-stops a body it lost: its watchdog holds",
     )
     from robot_runtime import ratewatch
 
@@ -150,7 +152,7 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
 
 def _brain_settings(args: argparse.Namespace) -> BrainSettings:
     """The brain's settings from ``--state-timeout-ms`` (``brain``, and ``sim --split``)."""
-    from robot_runtime.remote.brain_node import BrainSettings
+    from robot_runtime.remote.brain_node import DERIVED, BrainSettings
 
     kw: dict[str, float] = {}
     ms = getattr(args, "state_timeout_ms", None)
@@ -162,7 +164,9 @@ def _brain_settings(args: argparse.Namespace) -> BrainSettings:
     floor = getattr(args, "rate_floor", None)
     if floor is not None:
         kw["rate_floor"] = floor
-    return BrainSettings(enable_timeout_s=None, **kw)
+    # a timeout given is taken as given; the others are derived at connect
+    derive = tuple(name for name in DERIVED if name not in kw)
+    return BrainSettings(enable_timeout_s=None, derive=derive, **kw)
 
 
 def _keys(robot: str, prefix: str | None) -> Keys:

@@ -54,7 +54,7 @@ import re
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -79,6 +79,16 @@ FloatArray = NDArray[np.float64]
 STALL_S = 0.05
 #: Body modes in which it follows the brain's commands.
 FOLLOWING = ("active", "rearm")
+#: The timeouts :func:`derive_timeouts` derives unless given.
+DERIVED = ("state_timeout_s", "ride_through_s", "service_timeout_s")
+#: A loaded host's stall the brain's state timeout allows beyond the body's watchdog (s).
+STATE_MARGIN_S = 0.05
+#: TCP's minimum retransmission timeout (s, Linux): a service call rides on the reliable link.
+TCP_MIN_RTO_S = 0.2
+#: The shortest service timeout (s).
+SERVICE_FLOOR_S = 1.0
+#: Service calls that measure the round trip at connect (their median counts).
+RTT_PROBES = 3
 _MODE_WORDS = {
     "inactive": "is disabled (torque off): someone called disable, or a relaxed hold timed out",
     "hold": "holds the robot at its measured pose and did not resume on the brain's commands "
@@ -94,6 +104,11 @@ _MODE_WORDS = {
 @dataclass(frozen=True, slots=True)
 class BrainSettings:
     """Timeouts of the brain (all s).
+
+    The timeouts named in ``derive`` are replaced at connect by :func:`derive_timeouts`,
+    from the body's watchdog settings (its ``status``) and the round trip measured then; the
+    values here are what a body that does not say keeps.  The command line derives all three
+    (:data:`DERIVED`) but those given; settings made here derive none unless told.
 
     Attributes:
         state_timeout_s: no valid STATE for this long and the body is lost (0.3 s: over
@@ -115,6 +130,9 @@ class BrainSettings:
         rate_floor: below this fraction of the control rate for 1 s (ticks: STATEs the brain
             answered) the brain stops commanding, the body's watchdog holds
             (:mod:`robot_runtime.ratewatch`; 0: never).
+        derive: the timeouts derived at connect (names of these fields among
+            ``state_timeout_s``, ``ride_through_s``, ``service_timeout_s``; empty: all as
+            given).
     """
 
     state_timeout_s: float = 0.3
@@ -128,6 +146,77 @@ class BrainSettings:
     ride_through_s: float = 1.0
     reply_share: float = 0.5
     rate_floor: float = 0.5
+    derive: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.derive) - set(DERIVED))
+        if unknown:
+            raise ValueError(f"BrainSettings.derive: unknown {', '.join(unknown)}")
+
+
+def derive_timeouts(
+    settings: BrainSettings, watchdog: dict[str, Any] | None, rtt_s: float
+) -> tuple[BrainSettings, str]:
+    """The brain's timeouts from the body's watchdog and the measured round trip.
+
+    Rules (each only for a field in ``settings.derive``; the others stay as given):
+
+    * ``state_timeout_s = cmd_timeout + 2 rtt + STATE_MARGIN_S``: the brain stops commanding
+      on a silence only after the body's own watchdog would have held (``cmd_timeout_ms``,
+      body time), a round trip for what was in flight, twice for jitter, and a margin for a
+      loaded host's stall (250 ms + 2 x 1 ms + 50 ms = 0.3 s with the body's defaults on one
+      host: the value it had before it was derived);
+    * ``ride_through_s = relax_after``: the brain waits for STATE (or commands a holding body
+      on) as long as the body can still resume by itself; after the relax only ``enable``
+      resumes, so waiting longer drives nothing;
+    * ``service_timeout_s = max(SERVICE_FLOOR_S, 2 (TCP_MIN_RTO_S + 2 rtt))``: half of it is
+      the call's deadline at the body (``reply_share``), which then covers one of TCP's
+      retransmissions and a round trip each way.
+
+    Args:
+        settings: the brain's settings (their values are the fallbacks).
+        watchdog: the body's ``status`` ``watchdog`` block (``cmd_timeout_ms``,
+            ``relax_after_ms``), or ``None`` when the body did not say.
+        rtt_s: the measured round trip of a service call (s); NaN: not measured.
+
+    Returns:
+        The settings to run with, and one line saying what was derived from what.
+    """
+    rtt = rtt_s if math.isfinite(rtt_s) and rtt_s > 0.0 else 0.0
+    wd = watchdog if isinstance(watchdog, dict) else {}
+    changes: dict[str, float] = {}
+    words: list[str] = []
+
+    def ms_of(key: str) -> float | None:
+        value = wd.get(key)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return None
+        return float(value) if math.isfinite(value) and value >= 0.0 else None
+
+    cmd_ms = ms_of("cmd_timeout_ms")
+    if "state_timeout_s" in settings.derive and cmd_ms is not None and cmd_ms > 0.0:
+        changes["state_timeout_s"] = cmd_ms * 1e-3 + 2.0 * rtt + STATE_MARGIN_S
+        words.append(
+            f"state timeout {changes['state_timeout_s'] * 1e3:.0f} ms (body watchdog "
+            f"{cmd_ms:g} ms + 2 x round trip + {STATE_MARGIN_S * 1e3:.0f} ms)"
+        )
+    relax_ms = ms_of("relax_after_ms")
+    if "ride_through_s" in settings.derive and relax_ms is not None:
+        changes["ride_through_s"] = relax_ms * 1e-3
+        words.append(f"ride-through {relax_ms:g} ms (the body's relax_after_ms)")
+    if "service_timeout_s" in settings.derive:
+        changes["service_timeout_s"] = max(SERVICE_FLOOR_S, 2.0 * (TCP_MIN_RTO_S + 2.0 * rtt))
+        words.append(f"service timeout {changes['service_timeout_s'] * 1e3:.0f} ms")
+    measured = f"round trip {rtt_s * 1e3:.1f} ms" if math.isfinite(rtt_s) else "no round trip"
+    said = "" if wd else "; the body did not give its watchdog: those stay as given"
+    line = f"{measured}: " + (", ".join(words) if words else "nothing derived") + said
+    derived = replace(
+        settings,
+        state_timeout_s=changes.get("state_timeout_s", settings.state_timeout_s),
+        ride_through_s=changes.get("ride_through_s", settings.ride_through_s),
+        service_timeout_s=changes.get("service_timeout_s", settings.service_timeout_s),
+    )
+    return derived, line
 
 
 class _StateQueue(FifoBox):
@@ -468,6 +557,7 @@ class RemoteBody:
             self.feed.wait_next(min(left, 0.05))
         if self.feed.state is not None and self.feed.present:
             self._refuse_fallen(self.feed.state)
+            self._derive()
             self._connected = True
             return
         try:
@@ -490,6 +580,31 @@ class RemoteBody:
             f"a body is present but sent no valid STATE within "
             f"{self.settings.connect_timeout_s:.1f} s{why}",
         )
+
+    def _derive(self) -> None:
+        """Measure the round trip with ``status`` calls and derive the timeouts from it
+        and the body's watchdog (:func:`derive_timeouts`); event ``timeouts``."""
+        if not self.settings.derive:
+            return
+        rtts: list[float] = []
+        watchdog: dict[str, Any] | None = None
+        for _ in range(RTT_PROBES):
+            start = time.monotonic()
+            try:
+                ok, text = self.link.call("status", "", self.settings.service_timeout_s)
+            except LinkError:
+                break
+            rtts.append(time.monotonic() - start)
+            try:
+                status = json.loads(text) if ok else None
+            except ValueError:
+                status = None
+            if isinstance(status, dict) and isinstance(status.get("watchdog"), dict):
+                watchdog = status["watchdog"]
+        # the median: one probe that met a retransmission is not the link's round trip
+        rtt = sorted(rtts)[len(rtts) // 2] if rtts else math.nan
+        self.settings, line = derive_timeouts(self.settings, watchdog, rtt)
+        self._event(math.nan, "timeouts", line)
 
     def reset_hint(self) -> str:
         """The command that resets this body (its endpoint, zenoh file and prefix)."""
@@ -603,7 +718,9 @@ class RemoteBody:
             ago = (time.monotonic() - lost) * 1e3 if lost is not None else math.nan
             raise self._lose(
                 f"the body's presence token is gone ({ago:.0f} ms ago): the body process "
-                "died or closed its session; the brain stopped commanding"
+                "died or closed its session, or nothing came through the link for the "
+                f"liveliness lease ({self.link.settings.lease_ms} ms: a stopped body, an "
+                "outage); the brain stopped commanding"
             )
         age = self.feed.age_s()
         if age > self.settings.state_timeout_s and self._commanding:
@@ -979,7 +1096,7 @@ def run_brain(
     from robot_runtime.loop import run_closed_loop
     from robot_runtime.model.sagittal import SagittalModel
 
-    s = settings or BrainSettings()
+    s = settings or BrainSettings(derive=DERIVED)
     controller = PaperController(SagittalModel.from_description(description), params)
     ticks = round(duration_s / control_dt_s) + 64
     stats = LinkStats(capacity=ticks)
@@ -991,8 +1108,9 @@ def run_brain(
         link.announce("brain")
         feed = StateFeed(link, len(description.joints), stats)
         body = RemoteBody(link, description, feed, s, enable, control_dt_s, on_report)
-        plant = RemotePlant(feed, s.state_timeout_s)
         body.connect()
+        s = body.settings  # the timeouts derived at connect
+        plant = RemotePlant(feed, s.state_timeout_s)
         if on_connected is not None:
             on_connected()
         tel = _Telemetry(link, trace_columns(description.joint_names), stats, s.health_period_s)

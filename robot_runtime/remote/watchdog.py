@@ -247,17 +247,12 @@ class Watchdog:
             return ok, why
         if self.mode in DRIVEN:
             return True, f"already enabled ({self.mode})"
-        was = self.mode
         self.fault_reason = None
-        self._enabled_at = now
-        self._forgiven_s = 0.0
-        self._ramp_start = math.nan
-        self._to(
-            REARM,
-            "enabled",
-            f"{reason} (from {was}): ramping from the measured positions to the brain's "
-            f"goals over {self.config.rearm_ramp_s:g} s",
+        self._rearm(
             now,
+            "enabled",
+            f"{reason} (from {self.mode}): ramping from the measured positions to the brain's "
+            f"goals over {self.config.rearm_ramp_s:g} s",
         )
         return True, (
             f"enabled: re-arming from the measured positions over {self.config.rearm_ramp_s:g} s"
@@ -343,17 +338,21 @@ class Watchdog:
     def _resume(self, now: float) -> None:
         held = (now - self._hold_since) * 1e3
         self.hold_resumes += 1
-        self._enabled_at = now
-        self._forgiven_s = 0.0
-        self._ramp_start = math.nan
-        self._to(
-            REARM,
+        self._rearm(
+            now,
             "hold_resumed",
             f"the brain's fresh commands came back after a {held:.0f} ms hold (before "
             f"relax_after {self.config.relax_after_ms:g} ms): ramping from the measured "
             f"positions to its goals over {self.config.rearm_ramp_s:g} s",
-            now,
         )
+
+    def _rearm(self, now: float, event: str, reason: str) -> None:
+        """Into ``rearm`` at ``now``: the ramp starts at the next command, the command
+        timeout counts from here."""
+        self._enabled_at = now
+        self._forgiven_s = 0.0
+        self._ramp_start = math.nan
+        self._to(REARM, event, reason, now)
 
     def brain(self, alive: bool, now: float) -> None:
         """The brain's presence token appeared (``alive``) or went away."""

@@ -15,5 +15,16 @@ __all__ = [
     "NetlabError",
     "Proc",
     "namespaces",
+    "require_root",
     "root_problem",
 ]
+
+
+def require_root() -> None:
+    """Fail the calling test, without a traceback, when this process cannot build a lab (not
+    root, no ``ip``): the netlab tests run in CI as root and are never skipped."""
+    problem = root_problem()
+    if problem:
+        import pytest
+
+        pytest.fail(problem, pytrace=False)

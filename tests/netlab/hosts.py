@@ -324,6 +324,13 @@ class Netlab:
         except KeyError:
             raise NetlabError(f"no host {name!r} in this lab ({', '.join(self.hosts)})") from None
 
+    def clean_link(self) -> Netlab:
+        """No impairment on any direction and the bridge's counters zeroed (a test's fresh
+        start in a lab its module shares); returns this lab."""
+        self.bridge.reset()
+        self.bridge.clear()
+        return self
+
     def address(self, name: str) -> str:
         """The IPv4 address of host ``name`` (``10.77.0.x``)."""
         return self.host(name).address
