@@ -64,7 +64,9 @@ def header(argv: Sequence[str] | None = None) -> str:
     """
     args = list(sys.argv if argv is None else argv)
     script = f"bench/{Path(args[0]).name}" if args else "bench/?"
-    command = " ".join([".venv/bin/python", script, *args[1:]])
+    # the environment it ran in: `./dev latest` runs the benches in .venv-latest
+    venv = ".venv-latest" if Path(sys.prefix).name == ".venv-latest" else ".venv"
+    command = " ".join([f"{venv}/bin/python", script, *args[1:]])
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     try:
         load = "/".join(f"{x:.1f}" for x in os.getloadavg())

@@ -19,7 +19,8 @@ The likely cause comes from what the window's ticks were fed, most specific firs
 retries`` (any retry in the window), ``link round trip`` (the window's mean round trip longer
 than one control period: the mean, so that the slow ticks count while the window is still
 mostly the fast ones before them), else ``overruns`` (the loop's own work, or a host that did
-not run it in time).
+not run it in time; a stretch of :data:`STALL_PERIODS` periods or more without a tick is named,
+with its length: the process itself was not run).
 
 Pure: no clock, no I/O; the times are the caller's (the tests feed synthetic ones).  A tick
 costs O(1) (deques); the cause is worked out when an event is made, and four times a window
@@ -49,6 +50,9 @@ BUS_RETRIES = "bus retries"
 LINK_ROUND_TRIP = "link round trip"
 OVERRUNS = "overruns"
 CAUSES = (BUS_RETRIES, LINK_ROUND_TRIP, OVERRUNS)
+#: A stretch this many periods long without a tick is named in the ``overruns`` cause: the
+#: process itself was not run (a stop, a host that did not schedule it).
+STALL_PERIODS = 10.0
 
 RATE_LOW = "rate_low"
 RATE_OK = "rate_ok"
@@ -279,11 +283,32 @@ class RateMonitor:
                     f"link round trip {rtt * 1e3:.1f} ms on average {w}, longer than the "
                     f"{self._period_s * 1e3:.1f} ms period",
                 )
+        gap = self._longest_gap_s()
+        if gap > STALL_PERIODS * self._period_s:
+            return (
+                OVERRUNS,
+                f"no tick for {gap * 1e3:.0f} ms {w}: the process did not run (stopped, or a "
+                f"host that did not schedule it); {self._sum_overruns} of {len(self._times)} "
+                "ticks overran",
+            )
         return (
             OVERRUNS,
             f"{self._sum_overruns} of {len(self._times)} ticks overran {w} (the loop's own "
             "work, or a host that did not run it in time)",
         )
+
+    def _longest_gap_s(self) -> float:
+        """The longest time without a tick in the window ending at the newest tick (s), the
+        stretch before its first tick included (O(window), only when a cause is asked)."""
+        times = self._times
+        if not times:
+            return 0.0
+        longest = times[0] - (times[-1] - self.window_s)
+        prev = times[0]
+        for t in times:
+            longest = max(longest, t - prev)
+            prev = t
+        return longest
 
     def _event(self, event: str, now_s: float, achieved: float) -> RateEvent:
         cause, detail = self.cause() if event != RATE_OK else (None, "")

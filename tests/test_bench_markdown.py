@@ -40,7 +40,7 @@ QUICK = [
 ]  # fmt: skip
 
 HEADER = re.compile(
-    r"^Printed by `\.venv/bin/python bench/(?P<bench>[\w.]+\.py)(?P<args>[^`]*)` on "
+    r"^Printed by `\.venv(?:-latest)?/bin/python bench/(?P<bench>[\w.]+\.py)(?P<args>[^`]*)` on "
     r"(?P<date>\d{4}-\d\d-\d\d \d\d:\d\d UTC); machine: (?P<cores>\d+) cores \((?P<cpu>[^)]+)\), "
     r"load average [\d./na]+ \(1/5/15 min\) at the start; Python (?P<python>[\d.]+)"
 )

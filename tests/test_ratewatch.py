@@ -76,7 +76,7 @@ def test_rate_low_once_per_episode_with_the_overruns_cause_then_rate_ok() -> Non
     low = events[0]
     assert low.cause == OVERRUNS and low.target_hz == TARGET
     assert low.achieved_hz < 0.9 * TARGET
-    assert "ticks overran" in low.detail
+    assert "ticks overran" in low.detail and "no tick for" not in low.detail
     assert mon.achieved_hz == pytest.approx(150.0, abs=1.0)
     warning = mon.warning()
     assert warning is not None and OVERRUNS in warning and "of 200 Hz" in warning
@@ -163,6 +163,12 @@ def test_a_single_stall_is_not_a_floor_stop() -> None:
         t, events = feed(mon, t + stall, 3.0, TARGET)
         assert kinds(events) == [RATE_LOW, RATE_OK], stall
         assert mon.stop is None
+        # the cause names the stretch without a tick (the window's worth at most): the
+        # process was not run, which a count of overruns alone would not say
+        low = events[0]
+        assert low.cause == OVERRUNS, low
+        assert f"no tick for {min(stall * 1e3 + 5, 1000):.0f} ms" in low.detail, low.detail
+        assert "the process did not run" in low.detail
 
 
 def test_half_speed_stays_clear_of_the_floor() -> None:
