@@ -21,6 +21,10 @@ impaired as the row says.  Rows (the issue's "required" column in brackets):
   two stops and after a replacement drives (stops never merge into a longer one), so with
   replaced brains the stops go on past the control time.
 
+Two diagnostic rows, only when named in ``--rows``: ``loss2`` (the first row's 2 % loss alone)
+and ``jitter20`` (its 20 +- 10 ms alone), with the first row's requirement, to tell which of
+the two a link that misses it cannot carry.
+
 Figures per run: from the body's ``--events`` JSON lines (``robot_runtime/remote/watchdog.py``
 and the body node): holds (entries into mode ``hold``: ``watchdog_hold``, ``brain_lost``...),
 ``hold_resumed``, ``relaxed``, ``torque_off_timeout``, ``estop``, ``fell``, ``rate_low``;
@@ -144,7 +148,25 @@ CONDITIONS = (
     ),
     Condition("sigstop10", "SIGSTOP body 1 s x10", "0 latched e-stops", sigstops_s=(1.0,) * 10),
 )
-BY_NAME = {c.name: c for c in CONDITIONS}
+#: Rows only for ``--rows``, not in ``all``: the first row's two impairments apart (the loss
+#: alone, the delay and jitter alone), judged by its requirement, to tell which one a link
+#: that misses it cannot carry.
+DIAGNOSTIC = (
+    Condition(
+        "loss2",
+        "2 % loss (no delay)",
+        "as 2 % loss + 20±10 ms (its loss alone)",
+        loss=0.02,
+    ),
+    Condition(
+        "jitter20",
+        "20±10 ms (no loss)",
+        "as 2 % loss + 20±10 ms (its delay alone)",
+        delay_ms=20.0,
+        jitter_ms=10.0,
+    ),
+)
+BY_NAME = {c.name: c for c in (*CONDITIONS, *DIAGNOSTIC)}
 
 
 @dataclass(slots=True)
@@ -405,7 +427,7 @@ def judge(run: Run, ref_steps: int) -> bool:
     """Whether ``run`` meets its row's requirement (issue 13's "required" column)."""
     safe = run.estops == 0 and run.torque_offs == 0 and run.falls == 0
     name = run.condition.name
-    if name == "loss2_jitter":
+    if name in ("loss2_jitter", "loss2", "jitter20"):
         return (
             safe
             and run.holds == 0
@@ -456,7 +478,7 @@ def _fmt(v: float, nd: int = 2) -> str:
 def table_rows(runs: Sequence[Run], ref_steps: int, secure: bool) -> list[tuple[str, ...]]:
     """One row per condition of ``runs``, aggregated over their seeds."""
     rows: list[tuple[str, ...]] = []
-    for cond in CONDITIONS:
+    for cond in (*CONDITIONS, *DIAGNOSTIC):
         mine = [r for r in runs if r.condition is cond]
         if not mine:
             continue
@@ -527,7 +549,8 @@ def main() -> None:
         "--rows",
         type=_rows_argument,
         default=CONDITIONS,
-        help=f"all (default) or a comma-separated list of: {', '.join(BY_NAME)}",
+        help=f"all (default: {', '.join(c.name for c in CONDITIONS)}) or a comma-separated "
+        f"list of those and the diagnostic rows {', '.join(c.name for c in DIAGNOSTIC)}",
     )
     parser.add_argument(
         "--secure", action="store_true", help="the secure set (tls + quic, mTLS, access list)"

@@ -37,6 +37,8 @@ QUICK = [
     ("emulated_physics.py", ["--periods", "10", "--repeat", "1"], "CPU ms"),
     ("link.py", ["--count", "10", "--warmup", "2", "--no-split"], "p50 ms"),
     ("operator_run.py", ["--seconds", "0.5", "--events", "2", "--no-peer"], "Hz"),
+    # as root (network namespaces), as the netlab tests: one short run of a diagnostic row
+    ("link_impair.py", ["--seconds", "3", "--seeds", "1", "--rows", "loss2"], "e-stops"),
 ]  # fmt: skip
 
 HEADER = re.compile(

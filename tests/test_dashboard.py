@@ -544,3 +544,19 @@ def test_bad_input() -> None:
         main(["--web", "--viewer"])
     assert exc.value.code == 2
     assert main(["--save", "x.rrd", "--robot", "no_such_robot"]) == 2
+
+
+def test_the_web_server_serves_a_late_page_newest_first_and_keeps_its_memory_limit() -> None:
+    """A page opened after the run started gets the newest data first (without it, a page
+    that loads in 15 s under software rendering starts 8-11 s behind: docs/dashboard.md), and
+    the server's buffer for late pages is capped; the native viewer gets its own limit."""
+    from robot_runtime.dashboard.app import DashboardOptions, viewer_command
+
+    web = viewer_command(DashboardOptions(mode="web", memory_limit="1GB"), 9877, 9090)
+    assert "--serve-web" in web and "--newest-first" in web
+    assert web[web.index("--server-memory-limit") + 1] == "1GB"
+    assert web[web.index("--web-viewer-port") + 1] == "9090"
+    assert web[web.index("--port") + 1] == "9877"
+    native = viewer_command(DashboardOptions(mode="viewer"), 9877, 0)
+    assert "--newest-first" not in native and "--serve-web" not in native
+    assert native[native.index("--memory-limit") + 1] == DashboardOptions(mode="web").memory_limit

@@ -12,7 +12,10 @@ Where the recording goes (one of):
   ``exit_after_idle_s``);
 - ``web``: a ``rerun --serve-web`` child bound to ``bind`` (127.0.0.1 unless told) hosts the
   gRPC server and the web viewer; one JSON line on stdout says where
-  (``{"event": "serving", "web_url": ..., "grpc_url": ...}``); the child ends with us;
+  (``{"event": "serving", "web_url": ..., "grpc_url": ...}``); the child ends with us.  It
+  serves a page opened late newest data first (``--newest-first``), then the history: a page
+  that loads in 15 s under software rendering otherwise starts 8-11 s behind the run and
+  drains that backlog for most of a minute (``bench/dashboard_latency.py``);
 - ``viewer``: a native ``rerun`` viewer child, its gRPC server bound to ``bind``; it stays open
   after we end.
 
@@ -243,6 +246,25 @@ def _wait_listening(host: str, port: int, proc: subprocess.Popen[bytes], timeout
     raise DashboardError(f"the rerun viewer did not listen on {host}:{port} in {timeout_s:.0f} s")
 
 
+def viewer_command(options: DashboardOptions, grpc_port: int, web_port: int) -> list[str]:
+    """The ``rerun`` child's command line: the web server (mode ``web``: its gRPC server on
+    ``grpc_port``, the page on ``web_port``, a page that connects late served newest data
+    first) or the native viewer (``viewer``)."""
+    o = options
+    cmd = [*rerun_command(), "--bind", o.bind, "--port", str(grpc_port)]
+    if o.mode == "web":
+        return [
+            *cmd,
+            "--serve-web",
+            "--web-viewer-port",
+            str(web_port),
+            "--server-memory-limit",
+            o.memory_limit,
+            "--newest-first",
+        ]
+    return [*cmd, "--memory-limit", o.memory_limit, "--expect-data-soon"]
+
+
 class _Viewer:
     """Where the recording goes; owns the rerun child process, if any."""
 
@@ -259,18 +281,8 @@ class _Viewer:
             rec.set_sinks(rr.FileSink(str(o.save_path)), default_blueprint=blueprint)
             return
         grpc_port = o.grpc_port or free_port(o.bind)
-        cmd = [*rerun_command(), "--bind", o.bind, "--port", str(grpc_port)]
-        if o.mode == "web":
-            web_port = o.web_port or free_port(o.bind)
-            cmd += [
-                "--serve-web",
-                "--web-viewer-port",
-                str(web_port),
-                "--server-memory-limit",
-                o.memory_limit,
-            ]
-        else:
-            cmd += ["--memory-limit", o.memory_limit, "--expect-data-soon"]
+        web_port = (o.web_port or free_port(o.bind)) if o.mode == "web" else 0
+        cmd = viewer_command(o, grpc_port, web_port)
         try:
             self.proc = subprocess.Popen(
                 cmd,
