@@ -152,8 +152,8 @@ CMD_TIMEOUT_MS = 1000.0
 #: The body's default command watchdog timeout (ms).
 DEFAULT_CMD_TIMEOUT_MS = WatchdogConfig().cmd_timeout_ms
 #: Issue 13's targets: body late cycles over the bare timer's (``(late + 1) / (peer late +
-#: 1)``, so two clean runs read 1.0), and the through-brain round trip over the raw one (the
-#: two legs without a brain) plus the brain's tick compute, both at p50.
+#: 1)``, so two clean runs read 1.0), and the through-brain round trip over the two legs as
+#: the loop meets them (the raw round trip, paced) plus the brain's response, both at p50.
 TARGET_LATE_OVER_PEER = 1.1
 TARGET_RTT_OVER_LEGS = 1.2
 #: Target of every deadline-miss fraction of the split loop.
@@ -499,6 +499,8 @@ class BrainFigures:
     response_ms: tuple[float, float]
     tick_ms: tuple[float, float]
     commanded_s: float
+    #: the body's late cycles and the bare timer's (issue 13's ratio), also among ``misses``
+    late_vs_peer: tuple[Miss, Miss]
 
 
 def _ms_pair(d: object) -> tuple[float, float]:
@@ -657,6 +659,7 @@ def analyse(run: BrainRun, warmup: int) -> BrainFigures:
         _ms_pair(link.get("response_ms")),
         tick_ms,
         t1 - t0 if cmd_arrivals else 0.0,
+        (misses[0], misses[-1]),
     )
 
 
@@ -765,9 +768,9 @@ def ratio_figures(
         (f"p50 est. / (raw back to back {_fmt(r50)} + tick compute {_fmt(fig.tick_ms[0])} ms)",
          _fmt(hot, 2), "(reading)")
     )  # fmt: skip
-    late = fig.misses[0].count
-    peer = fig.misses[-1].count
-    if fig.misses[0].of and fig.misses[-1].of:
+    body_late, peer_late = fig.late_vs_peer
+    late, peer = body_late.count, peer_late.count
+    if body_late.of and peer_late.of:
         ratio = (late + 1) / (peer + 1)
         ok = "OK" if ratio <= TARGET_LATE_OVER_PEER else "MISSED"
         rows.append(
