@@ -4,7 +4,8 @@
 Measurements, rows of two tables:
 
 * raw zenoh ping-pong: this process (on the body's side: it listens) publishes a payload of a
-  STATE's size (14 joints with the simulator's truth, 916 B) on the state key; a child process
+  STATE's size as the body publishes it (version 2, 14 joints with the simulator's truth,
+  482 B) on the state key; a child process
   (on the brain's side: it connects) answers each with a payload of a COMMAND's size (14
   joints, 148 B) on the command key.  Both open their sessions with
   ``robot_runtime.transport.link`` (secure defaults, REALTIME QoS: real-time priority,
@@ -128,7 +129,7 @@ from robot_runtime.transport.link import REALTIME, FifoBox, Link, LinkSettings, 
 from robot_runtime.transport.messages import command_size, state_size
 
 JOINTS = 14
-STATE_BYTES = state_size(JOINTS, truth=True)
+STATE_BYTES = state_size(JOINTS, truth=True, version=msg.STATE_WIRE_VERSION)
 COMMAND_BYTES = command_size(JOINTS)
 #: How long one ping waits for its answer before it is counted lost (s).
 PING_TIMEOUT_S = 1.0

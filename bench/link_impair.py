@@ -31,8 +31,9 @@ and the body node): holds (entries into mode ``hold``: ``watchdog_hold``, ``brai
 counted over the whole session, the brain's closing ``disable`` included (a closing call the
 body drops as late shows as a ``brain_lost`` hold and its relax); a ``fell`` after the torque
 went off (the closing disable, an e-stop) is listed, not counted.  From the brain's
-``summary.json``: ``step_count``, the real-time factor (body time of control,
-the span of the trace's ``t``, over the loop's ``wall_s``) and the round trip p50
+``summary.json``: ``step_count``, the real-time factor (its ``realtime_factor``: the
+brain's control time over the loop's ``wall_s``; the body's own clock always keeps real time,
+so its span would hide a brain that falls behind) and the round trip p50
 (``link.rtt_ms.p50``).  The reference step count is the in-process run of the same scenario
 and duration (``robot-runtime sim --scenario push_forward --duration S``), run once.
 
@@ -44,9 +45,9 @@ its QUIC datagram companion, the access list; certificates written per run with
 aggregated over seeds (counts summed; steps and real-time factor min/median; round trip
 median of the runs' p50) and how many runs met the requirement; ``--markdown`` through
 ``bench/benchtable.py``.  Run as root (namespaces); the lab removes all it made (``--keep
-DIR`` keeps each run's body events and brain outputs for reading).  A run takes about the
-control time plus 5-10 s on the shared 2-core machine (more for ``sigstop10`` when brains are
-replaced): 5 rows x 5 seeds x 60 s is about 30-35 minutes.
+DIR`` keeps each run's body events, brain outputs and every process's log for reading).  A run
+takes about the control time plus 5-10 s on the shared 2-core machine (more for ``sigstop10``
+when brains are replaced): 5 rows x 5 seeds x 60 s is about 30-35 minutes.
 
     .venv/bin/python bench/link_impair.py [--seconds 60] [--seeds 5] [--rows all|NAME,...]
                                           [--secure] [--markdown] [--keep DIR]
@@ -192,6 +193,7 @@ class Run:
     driven_after_relax: int = 0
     hold_causes: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    drove: bool = False
     ok: bool = False
 
 
@@ -257,16 +259,10 @@ def _brain_figures(out: Path) -> tuple[int, float, float]:
     if not path.is_file():
         return -1, math.nan, math.nan
     summary = json.loads(path.read_text())
+    # the brain's control time over wall time (summary.json): not the body's clock, which
+    # always keeps real time, but how much control the brain did in it
     rtf = summary.get("realtime_factor")
     rtf = math.nan if rtf is None else float(rtf)
-    wall = summary.get("wall_s")
-    trace = out / "trace.npz"
-    if trace.is_file() and wall:
-        with np.load(trace) as tr:
-            t = np.asarray(tr["t"], dtype=np.float64)
-        t = t[np.isfinite(t)]
-        if t.size > 1:
-            rtf = float(t[-1] - t[0]) / float(wall)
     p50 = summary.get("link", {}).get("rtt_ms", {}).get("p50")
     return int(summary["step_count"]), rtf, math.nan if p50 is None else float(p50)
 
@@ -318,6 +314,7 @@ def split_run(
         t_spawn = time.time()
         brain = new_brain(seconds)
         driving = _wait_event(log, "rearmed", t_spawn, START_TIMEOUT_S)
+        run.drove = True
         t0 = time.monotonic() - (time.time() - float(driving["wall_time"]))
         acts: list[tuple[float, str, float]] = [
             (t0 + at, "outage", ms)
@@ -371,6 +368,9 @@ def split_run(
             if proc.popen.poll() is None:
                 proc.stop()
         body_rc = body.stop()
+        # what each process printed, kept with the run (the lab's own folder goes with it)
+        for name, proc in [("body", body), *((out.name, p) for p, out, _ in brains)]:
+            (folder / f"{name}.log").write_text(proc.text(), encoding="utf-8")
     if body_rc not in (0, None):
         run.notes.append(f"body exited {body_rc}: {body.text().strip()[-300:]}")
     run.brains = len(brains)
@@ -424,7 +424,11 @@ def _count(run: Run, events: list[dict[str, Any]]) -> None:
 
 
 def judge(run: Run, ref_steps: int) -> bool:
-    """Whether ``run`` meets its row's requirement (issue 13's "required" column)."""
+    """Whether ``run`` meets its row's requirement (issue 13's "required" column).  A run
+    whose first brain never drove the robot (no ``rearmed`` within the start timeout)
+    meets none: nothing it did not do can count as tolerated."""
+    if not run.drove:
+        return False
     safe = run.estops == 0 and run.torque_offs == 0 and run.falls == 0
     name = run.condition.name
     if name in ("loss2_jitter", "loss2", "jitter20"):

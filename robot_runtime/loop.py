@@ -43,6 +43,11 @@ SUPPORT_CODES = {"none": 0, "left": 1, "right": 2, "both": 3}
 #: A wrench whose time stamp has not advanced for this long (s) is stale: 20 samples of a
 #: 100 Hz FT 300 stream, long enough not to trip on a stall of the host.
 FT_TIMEOUT_S = 0.2
+#: Most control periods one tick of a plant that :attr:`Plant` ``follows_time`` catches up
+#: (the controller is stepped once per period the plant's clock moved, up to this many): a
+#: lost or bunched STATE on the link costs no control time; a longer gap (an outage, which the
+#: brain rides out without commanding) is not integrated through on a stale force.
+MAX_CATCH_UP_PERIODS = 4
 
 
 @dataclass(slots=True)
@@ -152,7 +157,16 @@ class BodyWrapper:
 
 
 class Plant(Protocol):
-    """Where time passes: the simulator steps physics, hardware just lets time go by."""
+    """Where time passes: the simulator steps physics, hardware just lets time go by.
+
+    A plant whose clock may move more than one control period between two ticks, because
+    ticks are paced by something else (the remote body's STATEs: one lost or several arriving
+    at once on the link), sets a class attribute ``follows_time = True``. The loop then keeps
+    control time on the plant's clock: the controller is stepped once per period the clock
+    moved (at most :data:`MAX_CATCH_UP_PERIODS`), and the run ends when the clock has run
+    ``duration_s``, however many ticks that took. Every other plant advances exactly one
+    period a tick.
+    """
 
     @property
     def time_s(self) -> float:
@@ -269,6 +283,8 @@ class LoopResult:
     overruns: int
     events: list[tuple[float, str, str]]
     reach_limited_ticks: int = 0
+    #: the run followed the plant's clock (:class:`Plant`): its length is the trace's time span
+    followed_time: bool = False
 
     def column(self, name: str) -> FloatArray:
         """One trace column by name."""
@@ -318,6 +334,7 @@ def run_closed_loop(
     bus_retries: Callable[[], int | None] | None = None,
     on_rate: Callable[[float, RateEvent], None] | None = None,
     rate_hold_only: bool = False,
+    ticks: int | None = None,
 ) -> LoopResult:
     """Bring the body up (configure, enable holding the present pose, tare the F/T sensor
     unloaded), run the loop for ``duration_s``, end in a safe state (torque off).
@@ -357,6 +374,9 @@ def run_closed_loop(
         rate_hold_only: a ``rate_floor`` holds and ends the loop without turning torque off
             (the brain: the body's watchdog takes the robot down its own ladder); default:
             torque off after the hold, as after a protection stop.
+        ticks: run exactly this many ticks (a replay of a recorded run) instead of
+            ``duration_s`` of control; a plant that ``follows_time`` is then caught up but
+            does not end the run by its clock.
     """
     model = SagittalModel.from_description(description)
     ctrl = controller or PaperController(model, params)
@@ -365,7 +385,7 @@ def run_closed_loop(
     n_j = len(description.joints)
     cols = trace_columns(description.joint_names)
     i_tick = cols.index("tick_us")
-    n = round(duration_s / control_dt_s)
+    n = round(duration_s / control_dt_s) if ticks is None else ticks
     trace = np.full((n, len(cols)), math.nan)
     q_req = np.zeros(n_j)
     truth = TruthSample()
@@ -417,11 +437,13 @@ def run_closed_loop(
             bus_retries,
             on_rate,
             rate_hold_only,
+            ticks is None,
         )
     except BaseException:
         body.estop(plant.time_s - t0, "the loop stopped on an unexpected error")
         raise
     wall = time.perf_counter() - wall0
+    follows = bool(getattr(plant, "follows_time", False))
     if (fault is None and fell is None) or held:
         body.disable(plant.time_s - t0, "end of run" if not held else "end of run after a hold")
     events = [(e.t, e.event, e.reason) for e in body.events]
@@ -436,6 +458,7 @@ def run_closed_loop(
         overruns,
         events,
         ctrl.reach_limited_ticks,
+        follows,
     )
 
 
@@ -464,6 +487,7 @@ def _loop(
     bus_retries: Callable[[], int | None] | None = None,
     on_rate: Callable[[float, RateEvent], None] | None = None,
     rate_hold_only: bool = False,
+    end_by_clock: bool = True,
 ) -> tuple[int, str | None, str | None, float | None, int, bool]:
     """The ticks of :func:`run_closed_loop`; returns (ticks run, fault, fall, fall time,
     overruns, held)."""
@@ -478,12 +502,25 @@ def _loop(
     every = max(1, n // 20)
     perf = time.perf_counter_ns
     deadline = last_wall = time.perf_counter()
+    follows = bool(getattr(plant, "follows_time", False))
+    end_t = n * dt if end_by_clock else math.inf
+    t_prev = math.nan
     k = 0
     for k in range(n):
         t = plant.time_s - t0
+        # a plant paced by something else: run until its clock has run the duration
+        if follows and k > 0 and t >= end_t - 0.5 * dt:
+            break
+        catch_up = 0
+        if follows and math.isfinite(t_prev):
+            periods = round((t - t_prev) / dt)
+            catch_up = min(max(periods - 1, 0), MAX_CATCH_UP_PERIODS - 1)
+        t_prev = t
         tick0 = perf()
         try:
             obs = body.read(t)
+            # a plant paced over the link: what the tick waited for its input is the link's
+            waited_ns = perf() - tick0 if follows else 0
             if protection is not None:
                 ps = protection.update(t, obs.joints)
                 for ev in ps.events:
@@ -515,9 +552,13 @@ def _loop(
             fx, fz, my = est.bar_force(obs)
             if not (math.isfinite(fx) and math.isfinite(fz) and math.isfinite(my)):
                 raise ControlError("the F/T sensor gave no reading (the bar force is unknown)")
+            # the periods the clock moved past without a tick, then this tick's (the same
+            # force: the newest measured); each steps the controller by one period
+            for i in range(catch_up, 0, -1):
+                ctrl.update(t - i * dt, dt, fx, fz, my, red_x, red_z, 0.0, 0.0, 0.0, 0.0)
             out = ctrl.update(t, dt, fx, fz, my, red_x, red_z, 0.0, 0.0, 0.0, 0.0)
             wb.targets(out, q_req)
-            sent = body.write(q_req, dt)
+            sent = body.write(q_req, dt * (1 + catch_up))
         except ControlError as exc:
             fault = f"t = {t:.3f} s: controller: {exc}"
             body.disable(t, f"controller fault: {exc}")
@@ -562,7 +603,10 @@ def _loop(
             body.disable(t, f"fall: {truth.fell}")
             k += 1
             break
+        advance0 = perf()
         plant.advance(dt)
+        if follows:
+            waited_ns += perf() - advance0
         late = tick_us > dt * 1e6
         if realtime:
             deadline += dt
@@ -588,7 +632,10 @@ def _loop(
                 retries0 = now_retries
             # the row's round trip (the brain's telemetry hook fills it; NaN in one process)
             rtt_s = row[i_tick + 3] * 1e-3
-            for rev in rate.tick(wall_now, retries=retries, rtt_s=rtt_s, overrun=late):
+            waited = waited_ns * 1e-9
+            for rev in rate.tick(
+                wall_now, retries=retries, rtt_s=rtt_s, overrun=late, waited_s=waited
+            ):
                 body.events.append(BodyEvent(t, rev.event, rev.words))
                 if on_rate is not None:
                     on_rate(t, rev)

@@ -20,7 +20,9 @@ retries`` (any retry in the window), ``link round trip`` (the window's mean roun
 than one control period: the mean, so that the slow ticks count while the window is still
 mostly the fast ones before them), else ``overruns`` (the loop's own work, or a host that did
 not run it in time; a stretch of :data:`STALL_PERIODS` periods or more without a tick is named,
-with its length: the process itself was not run).
+with its length: the process itself was not run).  A stretch the loop spent waiting for its input
+over the link (the brain's wait for STATE, ``waited_s``) is the link's: ``link round trip``,
+"the link was silent".
 
 Pure: no clock, no I/O; the times are the caller's (the tests feed synthetic ones).  A tick
 costs O(1) (deques); the cause is worked out when an event is made, and four times a window
@@ -152,6 +154,7 @@ class RateMonitor:
         self._retries: collections.deque[int] = collections.deque()
         self._rtts: collections.deque[float] = collections.deque()
         self._overruns: collections.deque[bool] = collections.deque()
+        self._waits: collections.deque[float] = collections.deque()
         self._sum_retries = 0
         self._sum_overruns = 0
         self._first = math.nan
@@ -188,7 +191,7 @@ class RateMonitor:
 
     def reset(self) -> None:
         """Forget the window and the episode (the loop paused on purpose); counts stay."""
-        for q in (self._times, self._retries, self._rtts, self._overruns):
+        for q in (self._times, self._retries, self._rtts, self._overruns, self._waits):
             q.clear()
         self._sum_retries = self._sum_overruns = 0
         self._first = self._below_floor_since = math.nan
@@ -201,6 +204,7 @@ class RateMonitor:
         retries: int = 0,
         rtt_s: float = math.nan,
         overrun: bool = False,
+        waited_s: float = 0.0,
     ) -> list[RateEvent]:
         """One tick of the loop at ``now_s`` (s, monotonic, not before the previous tick's).
 
@@ -208,6 +212,8 @@ class RateMonitor:
             retries: transactions the servo bus sent again during this tick (>= 0).
             rtt_s: the newest link round trip (s; NaN: unknown or no link).
             overrun: the tick ended past its deadline.
+            waited_s: how long the tick waited for its input over the link (s; the brain's
+                wait for STATE): a stretch without a tick spent waiting is the link's.
 
         Returns:
             The events of this tick (usually none; the list is reused by the next call).
@@ -229,6 +235,7 @@ class RateMonitor:
         self._retries.append(n_retries)
         self._rtts.append(rtt_s)
         self._overruns.append(bool(overrun))
+        self._waits.append(waited_s if math.isfinite(waited_s) else 0.0)
         self._sum_retries += n_retries
         self._sum_overruns += bool(overrun)
         edge = now_s - self.window_s
@@ -237,6 +244,7 @@ class RateMonitor:
             self._sum_retries -= self._retries.popleft()
             self._rtts.popleft()
             self._sum_overruns -= self._overruns.popleft()
+            self._waits.popleft()
         if now_s - self._first < self.window_s:
             return events  # the window is not full yet: nothing to judge
         achieved = len(times) / self.window_s
@@ -284,6 +292,13 @@ class RateMonitor:
                     f"{self._period_s * 1e3:.1f} ms period",
                 )
         gap = self._longest_gap_s()
+        waited = max(self._waits, default=0.0)
+        if gap > STALL_PERIODS * self._period_s and waited >= 0.5 * gap:
+            return (
+                LINK_ROUND_TRIP,
+                f"no input for {waited * 1e3:.0f} ms {w}: the link was silent (an outage, or "
+                "the other side stopped)",
+            )
         if gap > STALL_PERIODS * self._period_s:
             return (
                 OVERRUNS,

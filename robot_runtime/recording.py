@@ -185,6 +185,8 @@ def make_header(
         "duration_s": duration_s,
         "seed": seed,
         "clock": clock,
+        # a brain's loop keeps control time on the body's clock (robot_runtime.loop.Plant)
+        "follows_time": clock == "split",
         "mount": {
             "shoulder_index": m.shoulder_index,
             "elbow_index": m.elbow_index,
@@ -225,6 +227,7 @@ RUN_KEYS = (
     "mount",
     "tare_samples",
     "ft_timeout_s",
+    "follows_time",
 )
 
 

@@ -357,10 +357,14 @@ class ReplayBody:
 
 
 class ReplayPlant:
-    """Time as recorded: the body time of the observation the next read returns (s)."""
+    """Time as recorded: the body time of the observation the next read returns (s).
+
+    ``follows_time`` as the recorded run's loop (its header's ``follows_time``: a brain's).
+    """
 
     def __init__(self, body: ReplayBody) -> None:
         self.body = body
+        self.follows_time = False
 
     @property
     def time_s(self) -> float:
@@ -487,6 +491,9 @@ def replay(
     mount = SensorMount(**_require(h, "mount", path, "the F/T mount is unknown"))
     body = ReplayBody(inputs.states, description, inputs.resync_rad)
     plant = ReplayPlant(body)
+    # a brain's run kept control time on the body's clock (robot_runtime.loop.Plant): so does
+    # its replay, or a STATE the link lost or merged would replay as one period
+    plant.follows_time = bool(h.get("follows_time"))
     paper = PaperController(SagittalModel.from_description(description), params)
     wall0 = time.perf_counter()
     result = run_closed_loop(
@@ -498,6 +505,7 @@ def replay(
         inputs.ticks * dt,
         dt,
         controller=paper,
+        ticks=inputs.ticks,
         tare_samples=inputs.tare_samples,
         ft_timeout_s=float(h.get("ft_timeout_s", 0.2)),
         on_tick=on_tick,

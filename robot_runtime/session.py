@@ -56,7 +56,8 @@ def admittance_ratio(
     w = max(1, round(settle_s / dt))
     if n <= w + 2 or not np.isfinite(push).any():
         return None
-    v = np.gradient(tip, dt)
+    # a run that followed the plant's clock has ticks at uneven times (Plant.follows_time)
+    v = np.gradient(tip, result.column("t")) if result.followed_time else np.gradient(tip, dt)
     ok = np.zeros(n, dtype=bool)
     for k in range(w, n - 1):
         seg = push[k - w : k + 1]
@@ -112,6 +113,9 @@ def summarise_session(
     tilt = c("trunk_tilt_deg")
     internal = c("bar_internal_n")
     duration = float(n * dt)
+    if result.followed_time and n:  # ticks may have been lost or merged: the clock's span
+        t_col = result.column("t")
+        duration = float(t_col[-1] - t_col[0] + dt)
     steps = [
         {
             "start_s": s.start_s,

@@ -67,7 +67,7 @@ def garbage(n: int, q: FloatArray, seq: int) -> list[bytes]:
     bad.mode = "active"
     good = msg.encode_state(bad, seq, time.monotonic())
     version = bytearray(good)
-    version[3] = 2
+    version[3] = 3
     magic = bytearray(good)
     magic[0:2] = b"XX"
     flags = bytearray(good)
@@ -290,7 +290,7 @@ def test_malformed_states_are_counted_and_dropped_never_used(
     assert sent >= 60 * per_cycle
     assert 0.8 * sent <= out.stats.rx_bad <= sent
     kinds = set(out.stats.bad_reasons)
-    assert {"state version #; this build reads version #", "bad magic # (expected #)"} <= kinds
+    assert {"state version #; this build reads version # or #", "bad magic # (expected #)"} <= kinds
     assert out.stats.rx_ok >= 200
     # the truth block came through; the round trip was measured on echoes
     np.testing.assert_array_equal(r.column("tip_true_x"), 0.123)
@@ -478,6 +478,38 @@ def test_a_short_outage_of_the_body_is_ridden_through_without_an_estop(
     assert not silent, silent
     # the run went on after the outage
     assert max(w for w, _, _ in fake.commands) > fake.stopped_s + 0.9
+
+
+def test_a_gap_of_state_while_enabling_is_waited_out(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    """The body goes silent right after it is enabled, for longer than the state timeout
+    but less than the ride-through (a datagram link still opening on a lossy network): the
+    brain commands nothing meanwhile, then runs as usual."""
+    fake = _fake(q0, pause_after=0.0, pause_s=0.5)
+    try:
+        out = _brain(
+            small14, params, fake.endpoint, duration_s=1.0, state_timeout_s=0.15
+        )  # fmt: skip
+    finally:
+        fake.close()
+    assert fake.paused and fake.stopped_s is not None
+    assert out.result.fault is None, (out.result.fault, out.result.events)
+    assert len(out.result.trace) > 150
+    silent = [w for w, _, _ in fake.commands if fake.stopped_s < w < fake.stopped_s + 0.45]
+    assert not silent, silent
+
+
+def test_a_body_silent_past_the_ride_through_while_enabling_is_lost(
+    small14: RobotDescription, params: ControllerParams, q0: FloatArray
+) -> None:
+    fake = _fake(q0, hang_after=0.0)
+    try:
+        out = _brain(small14, params, fake.endpoint, duration_s=1.0, state_timeout_s=0.15)
+    finally:
+        fake.close()
+    assert out.result.fault is not None and "while bringing the body up" in out.result.fault
+    assert out.lost is not None and "limit 1000 ms, the ride-through" in out.lost
 
 
 def test_a_vanished_body_is_reported_at_once(

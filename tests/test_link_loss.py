@@ -232,8 +232,12 @@ def test_the_secure_set_carries_both_links_with_mutual_tls(tmp_path: Path) -> No
 def test_state_and_commands_of_small14_fit_in_one_datagram() -> None:
     # an IP fragment lost is the whole message lost (and zenoh's own fragmentation over UDP
     # was reported to close sessions): every newest-wins message stays under the MTU
-    assert messages.state_size(14, True) <= ONE_DATAGRAM_B
+    wire = messages.STATE_WIRE_VERSION
+    assert messages.state_size(14, True, wire, text_bytes=62) <= ONE_DATAGRAM_B
     assert messages.command_size(14) <= ONE_DATAGRAM_B
+    # docs/deploy.md: "up to 49 joints" with the longest fall text
+    assert messages.state_size(49, True, wire, 62) <= ONE_DATAGRAM_B
+    assert messages.state_size(50, True, wire, 62) > ONE_DATAGRAM_B
 
 
 # ---------------------------------------------------------------------- across the bridge
@@ -248,6 +252,8 @@ def test_state_rides_the_udp_link_and_fits_one_datagram(link: Netlab) -> None:
         assert ready["datagram_links"] == [f"udp/{link.address('body')}:{PORT}"]
         assert gap < TCP_CUT_MS / 1000.0 * 0.6, f"state stopped for {gap * 1e3:.0f} ms"
         assert sizes and max(sizes) <= ONE_DATAGRAM_B, sizes
+        # the body publishes the compact version (482 B here, standing: no fall text)
+        assert set(sizes) == {messages.state_size(14, True, messages.STATE_WIRE_VERSION)}, sizes
         # the control: on the TCP link alone the same cut stops the state
         gap, _, ready = _probe_during_tcp_cut(link, [endpoint], None, best_effort=False)
         assert ready["best_effort"] == []

@@ -392,3 +392,49 @@ def test_the_command_line_writes_a_set_and_refuses_every_interface(
     assert certs.main(["--out", str(tmp_path / "x"), "--address", "0.0.0.0"]) == 2
     assert "every interface" in capsys.readouterr().err
     assert certs.main(["--out", str(tmp_path / "y"), "--address", "::1", "--port", "0"]) == 2
+
+
+def test_a_secure_handshake_that_does_not_finish_is_tried_again(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Something accepts TCP on the body's ``tls/`` port but the handshake never finishes (what
+    a lossy link does to a TLS + QUIC handshake now and then): the connect is tried
+    ``HANDSHAKE_ATTEMPTS`` times, warning each time, then one error says so; a port where
+    nothing listens fails at the first try (the other tests here)."""
+    from robot_runtime.transport.link import HANDSHAKE_ATTEMPTS
+
+    silent = socket.socket()
+    silent.bind(("127.0.0.1", 0))
+    silent.listen(16)
+    port = silent.getsockname()[1]
+    held: list[socket.socket] = []
+    stop = threading.Event()
+
+    def accept() -> None:
+        silent.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                held.append(silent.accept()[0])  # accepted, never answered
+            except OSError:
+                continue
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    made = certs.write_secure_set(tmp_path / "set", "127.0.0.1", port, KEYS.prefix)
+    t0 = time.monotonic()
+    try:
+        with (
+            caplog.at_level("WARNING", logger="robot_runtime.transport.link"),
+            pytest.raises(LinkError, match=f"did not finish in {CONNECT_MS} ms, 3 times"),
+        ):
+            peer(made.configs["brain"], "brain")
+    finally:
+        stop.set()
+        thread.join(2.0)
+        for s in held:
+            s.close()
+        silent.close()
+    took = time.monotonic() - t0
+    again = [r for r in caplog.records if "trying again" in r.getMessage()]
+    assert HANDSHAKE_ATTEMPTS == 3 and len(again) == 2, [r.getMessage() for r in again]
+    assert 3 * CONNECT_MS / 1000 <= took < 3 * CONNECT_MS / 1000 + 6.0, took

@@ -7,6 +7,7 @@ import math
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from robot_runtime.description import load_description
@@ -169,6 +170,24 @@ def test_a_single_stall_is_not_a_floor_stop() -> None:
         assert low.cause == OVERRUNS, low
         assert f"no tick for {min(stall * 1e3 + 5, 1000):.0f} ms" in low.detail, low.detail
         assert "the process did not run" in low.detail
+
+
+def test_a_stretch_spent_waiting_for_the_link_is_the_links() -> None:
+    """The brain's tick after an outage waited 310 ms for its STATE: the cause is the link
+    ("the link was silent"), not a process that was not run; the same gap without the wait
+    stays the process's."""
+    for waited, cause, words in (
+        (0.31, LINK_ROUND_TRIP, "no input for 310 ms in the last 1 s: the link was silent"),
+        (0.0, OVERRUNS, "the process did not run"),
+    ):
+        mon = RateMonitor(TARGET)
+        t, _ = feed(mon, 0.0, 2.0, TARGET)
+        t += 0.31
+        events = list(mon.tick(t, waited_s=waited))
+        t, more = feed(mon, t + 1 / TARGET, 2.0, TARGET)
+        events += more
+        assert kinds(events) == [RATE_LOW, RATE_OK], waited
+        assert events[0].cause == cause and words in events[0].detail, events[0].detail
 
 
 def test_half_speed_stays_clear_of_the_floor() -> None:
@@ -389,8 +408,9 @@ def test_a_brain_behind_a_jittery_link_reports_rate_low_by_the_link_round_trip(
 ) -> None:
     """Body and brain in two network namespaces, 20 ± 10 ms each way through the bridge, on
     TCP (issue 13 measured a real-time factor of 0.69): the brain's tick rate falls to about
-    0.7 of 200 Hz and it says ``rate_low`` with the cause ``link round trip`` while it runs;
-    above its floor (0.5), it is not stopped."""
+    0.7 of 200 Hz (STATEs arrive bunched: one tick takes the newest of each bunch) and it says
+    ``rate_low`` with the cause ``link round trip`` while it runs; above its floor (0.5), it is
+    not stopped, and its control time keeps the body's clock (``Plant.follows_time``)."""
     from tests.netlab import Netlab, root_problem
 
     problem = root_problem()
@@ -422,4 +442,7 @@ def test_a_brain_behind_a_jittery_link_reports_rate_low_by_the_link_round_trip(
     low = [e for e in summary["events"] if e["event"] == "rate_low"]
     assert low and "link round trip" in low[0]["reason"] and "ms on average" in low[0]["reason"]
     assert summary["status"] == "ok" and "rate_floor" not in [e["event"] for e in summary["events"]]
-    assert summary["realtime_factor"] < 0.9  # the loss the event reports
+    # the ticks the event reports lost; control time on the body's clock all the same
+    ticks = len(np.load(out / "trace.npz")["t"])
+    assert ticks < 0.9 * 6.0 / 0.005, ticks
+    assert summary["realtime_factor"] > 0.95 and summary["duration_s"] > 5.9, summary

@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from robot_runtime.recording import RecordingWriter, read_recording
@@ -91,7 +92,11 @@ def test_record_connect_without_scenario_replays_bit_identically(tmp_path: Path)
     done = run_cli("replay", str(out))
     assert done.returncode == 0, (done.stdout, done.stderr)
     assert "small14 / push_forward" in done.stdout, done.stdout
-    assert "replayed 800 ticks" in done.stdout, done.stdout
+    # 4 s of control: 800 ticks, fewer when STATEs arrived together (the brain's controller
+    # caught up: robot_runtime.loop.Plant), and the replay runs as many as the brain did
+    ticks = len(np.load(tmp_path / "brain" / "trace.npz")["t"])
+    assert 0.98 * 800 <= ticks <= 800
+    assert f"replayed {ticks} ticks" in done.stdout, done.stdout
     assert "bit-identical on every tick" in done.stdout, done.stdout
 
     # an older file (no brain_info): one line saying what to pass, then it replays with it

@@ -194,17 +194,21 @@ def test_split_recording_has_every_command_and_row_and_replays_identically(
     rec = read_recording(out)
     assert rec.tail is None
     counts = rec.counts()
-    assert counts["telemetry"] == len(brain.result.trace) == 1200
+    # one tick per STATE the brain took: two that arrived together are one tick (its
+    # controller catches up: the run is 6 s of the body's clock all the same)
+    ticks = len(brain.result.trace)
+    assert 0.98 * 1200 <= ticks <= 1200
+    assert counts["telemetry"] == ticks
     seq = check_sequences(rec)
     assert seq["telemetry"].missing == 0
     # lossless on loopback: link.py gives zenoh's DROP queues room for a stalled sender
     assert seq["state"].missing == 0
     assert seq["command"].missing == 0
-    assert counts["command"] + seq["command"].missing == 1200 + 20  # ticks + tare samples
+    assert counts["command"] + seq["command"].missing == ticks + 20  # ticks + tare samples
     assert seq["state"].restarts == seq["command"].restarts == 0
     assert counts["health-body"] > 10 and counts["health-brain"] > 10
     report = replay(rec)
     assert report.identical, report.mismatch
     # every tick when no command was lost, else up to the first lost one
-    assert report.ticks == 1200 if seq["command"].missing == 0 else report.ticks > 0
+    assert report.ticks == ticks if seq["command"].missing == 0 else report.ticks > 0
     assert math.isfinite(report.speed)

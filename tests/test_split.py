@@ -151,7 +151,11 @@ def test_split_run_writes_the_outputs_and_the_link_section(split_run: dict[str, 
     summary = json.loads((out / "summary.json").read_text())
     assert (out / "session.png").is_file()
     trace = np.load(out / "trace.npz")
-    assert len(trace[trace.files[0]]) == 3200
+    # one tick per STATE, 16 s of the body's clock: a STATE lost or merged on a loaded host
+    # costs a tick (the controller catches up), never control time
+    ticks = len(trace["t"])
+    assert 0.98 * 3200 <= ticks <= 3200
+    assert trace["t"][-1] == pytest.approx(16.0 - 0.005, abs=0.011)
     link = summary["link"]
     assert link["rx_bad"] == 0 and link["body_lost"] is None
     assert link["rtt_ms"]["samples"] > 3000
@@ -160,7 +164,7 @@ def test_split_run_writes_the_outputs_and_the_link_section(split_run: dict[str, 
     # on a loaded machine the odd STATE may be late, never many
     assert link["state_gaps"]["states_missed"] < 0.02 * 3200
     assert link["deadline_misses"] < 0.02 * 3200
-    assert link["commands"] >= 3200
+    assert link["commands"] >= ticks
     # the body ran in its own process and is gone now
     pid = link["split"]["body_pid"]
     assert pid != os.getpid()

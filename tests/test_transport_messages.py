@@ -8,6 +8,7 @@ truncations, extensions, flipped header bits and bytes, and every invalid field 
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import re
 import struct
@@ -142,6 +143,12 @@ def _sample_state(truth: bool) -> m.State:
 DECODERS: list[tuple[str, Callable[[bytes], object], bytes]] = [
     ("state", lambda b: m.decode_state(b, N), m.encode_state(_sample_state(False), 1, 2.0)),
     ("state+truth", lambda b: m.decode_state(b, N), m.encode_state(_sample_state(True), 1, 2.0)),
+    ("state v2", lambda b: m.decode_state(b, N), m.encode_state(_sample_state(False), 1, 2.0, 2)),
+    (
+        "state v2+truth",
+        lambda b: m.decode_state(b, N),
+        m.encode_state(_sample_state(True), 1, 2.0, 2),
+    ),
     ("command", lambda b: m.decode_command(b, N), m.encode_command(m.Command(np.ones(N)), 1, 2)),
     ("telemetry", m.decode_telemetry, m.encode_telemetry(np.arange(5.0), 0xDEADBEEF, 1, 2.0)),
     ("health", m.decode_health, m.encode_health("brain", "hold", {"cycles": 3.0}, 1, 2.0)),
@@ -152,6 +159,8 @@ IDS = [d[0] for d in DECODERS]
 SCHEMA_OF = {
     "state": m.STATE,
     "state+truth": m.STATE,
+    "state v2": m.STATE,
+    "state v2+truth": m.STATE,
     "command": m.COMMAND,
     "telemetry": m.TELEMETRY,
     "health": m.HEALTH,
@@ -178,6 +187,11 @@ def test_documented_sizes() -> None:
     assert m._ACK_FIXED.size == 4
     assert m.state_size(N, truth=True) == 916
     assert m.state_size(N, truth=False) == 764
+    assert m._STATE2_FIXED.size == 80
+    assert m._STATE2_PER_JOINT == 24
+    assert m._TRUTH2.size == 46
+    assert m.state_size(N, truth=True, version=2) == 482  # the link's, no fall text
+    assert m.state_size(N, truth=False, version=2) == 436
     assert m.command_size(N) == 148
     for n in (0, 1, N, m.MAX_JOINTS):
         assert m.state_size(n, False) == 148 + 44 * n
@@ -185,6 +199,13 @@ def test_documented_sizes() -> None:
         assert m.command_size(n) == 36 + 8 * n
         assert len(m.encode_state(m.State.empty(n), 0, 0.0)) == m.state_size(n, False)
         assert len(m.encode_state(m.State.empty(n, True), 0, 0.0)) == m.state_size(n, True)
+        assert m.state_size(n, False, 2) == 100 + 24 * n
+        assert m.state_size(n, True, 2, 17) == 146 + 24 * n + 17
+        assert len(m.encode_state(m.State.empty(n), 0, 0.0, 2)) == m.state_size(n, False, 2)
+        fallen = m.State.empty(n, True)
+        assert fallen.truth is not None
+        fallen.truth.fell = "trunk tilt 31 deg"  # 17 bytes
+        assert len(m.encode_state(fallen, 0, 0.0, 2)) == m.state_size(n, True, 2, 17)
         assert len(m.encode_command(m.Command(np.zeros(n)), 0, 0.0)) == m.command_size(n)
     assert len(m.encode_telemetry(np.zeros(7), 0, 0, 0.0)) == 28 + 8 * 7
     assert len(m.encode_health("body", "active", {}, 0, 0.0)) == 24 + 8 * len(m.HEALTH_FIELDS)
@@ -199,6 +220,8 @@ def test_doc_size_table_matches_the_code() -> None:
     assert rows == {
         "STATE, 14 joints, with truth": str(m.state_size(N, True)),
         "STATE, 14 joints, no truth": str(m.state_size(N, False)),
+        "STATE version 2, 14 joints, with truth, standing": str(m.state_size(N, True, 2)),
+        "STATE version 2, 14 joints, no truth": str(m.state_size(N, False, 2)),
         "COMMAND, 14 joints": str(m.command_size(N)),
     }
 
@@ -280,6 +303,69 @@ def test_state_with_truth_round_trip(msg: m.State, seq: int, stamp: float) -> No
     _check_header(h, m.STATE, m.FLAG_TRUTH, msg.n, seq, stamp)
     _check_state(got, msg)
     assert m.encode_state(got, seq, stamp) == buf
+
+
+def _f32(a: Any) -> Any:
+    """What version 2 carries of ``a``: each value rounded to f32, read back as f64."""
+    with np.errstate(over="ignore"):
+        return np.asarray(a, np.float64).astype(np.float32).astype(np.float64)
+
+
+def _as_version2(sent: m.State) -> m.State:
+    """``sent`` as version 2 delivers it: readings in f32, times untouched."""
+    out = copy.deepcopy(sent)
+    for name in ("force_n", "torque_nm", "raw_force_n", "raw_torque_nm", *m._STATE_ARRAYS[:5]):
+        setattr(out, name, _f32(getattr(sent, name)))
+    if out.truth is not None:
+        tr = out.truth
+        tr.push_n = _f32(tr.push_n)
+        for name in _TRUTH_SCALARS:
+            setattr(tr, name, float(_f32([getattr(tr, name)])[0]))
+    return out
+
+
+_TRUTH_SCALARS = (
+    "tip_x", "tip_z", "cop_x", "cop_y", "normal_force_n", "cop_margin_m", "trunk_tilt_deg",
+    "bar_internal_n",
+)  # fmt: skip
+
+
+@given(st.booleans().flatmap(states), u32, any_f64)
+def test_state_version_2_round_trip(msg: m.State, seq: int, stamp: float) -> None:
+    """Version 2 (the link's) carries readings in f32 and times in f64, exactly as that
+    rounding gives them; re-encoding what it decoded gives the same bytes."""
+    buf = m.encode_state(msg, seq, stamp, 2)
+    fell = b"" if msg.truth is None else (msg.truth.fell or "").encode("utf-8")
+    assert len(buf) == m.state_size(msg.n, msg.truth is not None, 2, len(fell))
+    h, got = m.decode_state(memoryview(buf), msg.n)
+    flags = 0 if msg.truth is None else m.FLAG_TRUTH
+    _check_header(h, m.STATE, flags, msg.n, seq, stamp, version=2)
+    _check_state(got, _as_version2(msg))
+    assert m.encode_state(got, seq, stamp, 2) == buf
+
+
+def test_state_version_2_keeps_what_the_brain_reads() -> None:
+    """f32 is far finer than any joint encoder: at ±π a position is within 2.4e-7 rad; a
+    reading beyond f32's range arrives as infinity, never as a wrong finite value."""
+    s = _sample_state(True)
+    s.position_rad = np.linspace(-math.pi, math.pi, N)
+    s.velocity_radps[:] = 1e300
+    _h, got = m.decode_state(m.encode_state(s, 0, 0.0, 2), N)
+    assert np.max(np.abs(got.position_rad - s.position_rad)) < 2.4e-7
+    assert np.isposinf(got.velocity_radps).all()
+    assert got.t == s.t and got.truth is not None and got.truth.fell == "trunk tilt 31 deg"
+    with pytest.raises(ValueError, match="version 3"):
+        m.encode_state(s, 0, 0.0, 3)
+
+
+def test_state_version_2_text_length_is_checked() -> None:
+    s = m.State.empty(2, truth=True)
+    buf = bytearray(m.encode_state(s, 0, 0.0, 2))
+    assert buf[-1] == 255  # fell None: no text byte follows the length
+    buf[-1] = 63
+    _rejects(lambda b: m.decode_state(b, 2), bytes(buf) + b"a" * 63, "length 63")
+    buf[-1] = 2
+    _rejects(lambda b: m.decode_state(b, 2), bytes(buf) + b"\xff\xfe", "UTF-8")
 
 
 def test_state_nan_readings_pass() -> None:
@@ -530,7 +616,12 @@ def test_wrong_magic_version_and_schema(
     for magic in (b"RS", b"rr", b"\x00\x00", b"\xff\xff"):
         _rejects(decode, magic + valid[2:], "magic")
         _rejects(m.peek_header, magic + valid[2:], "magic")
-    read = (1, m.REQUEST_VERSION) if name == "request" else (1,)
+    read = {"request": (1, m.REQUEST_VERSION)}.get(name, (1,))
+    if SCHEMA_OF[name] == m.STATE:
+        read = m.STATE_VERSIONS
+        # the other version's number on this body: its size no longer agrees
+        other = 1 if m.peek_header(valid).version == 2 else 2
+        _rejects(decode, _set(valid, 3, "B", other), "bytes, expected")
     for version in (0, 2, 3, 255):
         if version not in read:
             _rejects(decode, _set(valid, 3, "B", version), "version")
@@ -562,13 +653,18 @@ def _state_size_no_truth(n: int) -> int:
     return m.state_size(n, False)
 
 
+def _state2_size_no_truth(n: int) -> int:
+    return m.state_size(n, False, 2)
+
+
 @pytest.mark.parametrize(
     ("encoded", "decode", "size"),
     [
         (m.encode_state(m.State.empty(N), 0, 0.0), m.decode_state, _state_size_no_truth),
+        (m.encode_state(m.State.empty(N), 0, 0.0, 2), m.decode_state, _state2_size_no_truth),
         (m.encode_command(m.Command(np.zeros(N)), 0, 0.0), m.decode_command, m.command_size),
     ],
-    ids=["state", "command"],
+    ids=["state", "state v2", "command"],
 )
 def test_wrong_and_oversized_joint_count(
     encoded: bytes, decode: Callable[[bytes, int], object], size: Callable[[int], int]

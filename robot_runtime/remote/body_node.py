@@ -915,7 +915,9 @@ class BodyNode:
         if self._state_pub is None:
             return
         try:
-            self._state_pub.put(msg.encode_state(st, self._state_seq, time.monotonic()))
+            self._state_pub.put(
+                msg.encode_state(st, self._state_seq, time.monotonic(), msg.STATE_WIRE_VERSION)
+            )
         except Exception:
             self.counters.tx_errors += 1
 

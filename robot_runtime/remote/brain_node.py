@@ -663,7 +663,7 @@ class RemoteBody:
             state = self.feed.state
             if state is not None and state.mode in modes:
                 return state
-            self._check_alive()
+            self._bring_up_gap()
             if deadline is not None and time.monotonic() > deadline:
                 mode = state.mode if state is not None else "unknown"
                 # a timeout: the body keeps its own safe state (no e-stop for it)
@@ -671,7 +671,25 @@ class RemoteBody:
                     f"still {mode} after {timeout_s:.1f} s (expected {' or '.join(modes)})"
                 )
             if not self.feed.wait_next(self.settings.state_timeout_s):
-                self._check_alive()
+                self._bring_up_gap()
+
+    def _bring_up_gap(self) -> None:
+        """No STATE for a state timeout while bringing the body up: nothing is commanded yet,
+        so the gap (a datagram link still opening, a burst lost) is waited out as a running
+        brain rides one out, up to ``ride_through_s``.
+
+        Raises:
+            CommunicationError: the body's presence went, or no STATE for that long.
+        """
+        if self.feed.gone:
+            self._check_alive()
+        s = self.settings
+        age, limit = self.feed.age_s(), max(s.state_timeout_s, s.ride_through_s)
+        if age > limit:
+            raise self._lose(
+                f"no valid STATE for {age * 1e3:.0f} ms while bringing the body up (limit "
+                f"{limit * 1e3:.0f} ms, the ride-through): the body is hung or the link is cut"
+            )
 
     def enable(self, t: float = math.nan) -> None:
         """Enable the body and start commanding from its measured positions.
@@ -944,7 +962,15 @@ class RemoteBody:
 
 
 class RemotePlant:
-    """Time on the body's side: the plant's clock is the newest STATE's body time (s)."""
+    """Time on the body's side: the plant's clock is the newest STATE's body time (s).
+
+    The body paces the loop; a STATE lost on the link, or several arriving at once (jitter),
+    moves this clock more than one period between two ticks, so control time follows it
+    (``follows_time``: the loop catches the controller up, and a run lasts its duration of
+    body time).
+    """
+
+    follows_time = True
 
     def __init__(self, feed: StateFeed, state_timeout_s: float) -> None:
         self.feed = feed

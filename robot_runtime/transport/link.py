@@ -77,6 +77,10 @@ PROBE_TIMEOUT_S = 1.5
 #: first pause before that retry (ms), when a connect group has a datagram link.
 OPEN_TIMEOUT_MIN_MS = 500
 RETRY_PERIOD_MS = 100
+#: Session opens tried over ``tls/`` when the body accepts a TCP connection but the handshake
+#: does not finish in the connect timeout (a lossy link: at 10 % loss the secure set's TLS +
+#: QUIC handshake missed 3 s in 2 of about 10 connects); nothing listening fails at the first.
+HANDSHAKE_ATTEMPTS = 3
 
 _log = logging.getLogger(__name__)
 #: zenoh's own ``listen/endpoints`` when a file names none (every interface: never used).
@@ -436,11 +440,27 @@ def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
     """
     config = build_config(settings)
     connect = _endpoints(config, "connect/endpoints")
-    try:
-        return zenoh.open(config)
-    except Exception as exc:
-        words = str(exc).split(" at /", 1)[0]
-        if connect and "Unable to connect" in words:
+    for attempt in range(1, HANDSHAKE_ATTEMPTS + 1):
+        try:
+            return zenoh.open(config)
+        except Exception as exc:
+            words = str(exc).split(" at /", 1)[0]
+        unreached = bool(connect) and "Unable to connect" in words
+        secure = any(e.startswith("tls/") for e in connect)
+        if unreached and secure and attempt < HANDSHAKE_ATTEMPTS and _answers(_primary(connect)):
+            # the body accepts a connection but the TLS (and QUIC) handshake did not finish
+            # in the connect timeout: a lossy link, each lost segment of a handshake waiting
+            # for a retransmission; so the same again.  (Plain tcp/ + udp/ falls back to the
+            # reliable link below instead: that is how an older body without the companion is
+            # met, and its handshake has fewer round trips to lose.)
+            _log.warning(
+                "%s: %s answers but the handshake did not finish in %d ms (a lossy link?); "
+                "trying again (attempt %d of %d)",
+                who, ", ".join(_primary(connect)), settings.connect_timeout_ms, attempt + 1,
+                HANDSHAKE_ATTEMPTS,
+            )  # fmt: skip
+            continue
+        if unreached:
             reliable = replace(settings, best_effort_link=False)
             plain = _endpoints(build_config(reliable), "connect/endpoints")
             if plain != connect and _answers(plain):
@@ -454,8 +474,15 @@ def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
                 )
                 return open_session(reliable, who)
             where = ", ".join(_primary(connect))
+            if secure and attempt == HANDSHAKE_ATTEMPTS:
+                raise LinkError(
+                    where,
+                    f"{who}: it answers, but the TLS handshake did not finish in "
+                    f"{settings.connect_timeout_ms} ms, {attempt} times (does the body accept "
+                    "our certificate, user and password? a very lossy link?)",
+                ) from None
             hint = "is the body running and listening on it?"
-            if any(e.startswith("tls/") for e in connect):
+            if secure:
                 hint += " does the body accept our certificate, user and password?"
             raise LinkError(
                 where,
@@ -463,6 +490,7 @@ def open_session(settings: LinkSettings, who: str) -> zenoh.Session:
             ) from None
         where = ", ".join(_endpoints(config, "listen/endpoints") or connect) or "zenoh"
         raise LinkError(where, f"{who}: zenoh could not open the session: {words}") from None
+    raise AssertionError("unreachable: the last attempt returns or raises")
 
 
 def _answers(endpoints: Sequence[str]) -> bool:

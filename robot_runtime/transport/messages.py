@@ -5,7 +5,8 @@ Every message is a 20-byte header and a fixed little-endian body::
     offset size  field
     0      2     magic  b"RR"
     2      1     schema (STATE 1, COMMAND 2, TELEMETRY 3, HEALTH 4, ACK 5, REQUEST 6)
-    3      1     version of that schema's body (1; REQUEST 2: it carries its deadline)
+    3      1     version of that schema's body (1; REQUEST 2: it carries its deadline; STATE 1,
+                 every value in f64, or 2, the link's compact form in f32)
     4      2     flags (bit 0: STATE carries a simulator truth block; any other bit is unknown)
     6      2     count: joints (STATE, COMMAND), values (TELEMETRY, HEALTH), bytes (ACK, REQUEST)
     8      4     seq: the sender's sequence number of this key (wraps at 2**32)
@@ -17,7 +18,8 @@ and that every value that will be applied is finite.  Anything else raises :clas
 the receiver counts it and drops it, it is never applied.
 
 Encoding packs with :mod:`struct` and numpy views into one buffer per message (a STATE of 14
-joints is 1 kB and takes about 10 µs); decoding copies the arrays out, so nothing keeps a
+joints with the simulator's truth is 916 B in version 1, 482 B in version 2, and takes
+15-25 µs); decoding copies the arrays out, so nothing keeps a
 reference to zenoh's payload.
 """
 
@@ -52,6 +54,13 @@ SCHEMA_NAMES = {
 VERSION = 1
 #: REQUEST's version: 2 carries the call's deadline (1, without one, is still read).
 REQUEST_VERSION = 2
+#: STATE's versions: 1 carries every value in f64 (recordings: lossless); 2, the compact form
+#: the body publishes on the link, carries readings in f32 (times in f64) and only the bytes of
+#: the truth text: 482 B instead of 916 B for small14 in the simulator, so that 200 Hz of state
+#: fits a congestion-controlled datagram link (QUIC) on a lossy, long-delay network.
+STATE_VERSIONS = (1, 2)
+#: The version the body publishes on the link.
+STATE_WIRE_VERSION = 2
 FLAG_TRUTH = 0x0001
 
 #: Most joints a STATE or COMMAND may carry; most values of TELEMETRY; most text bytes.
@@ -71,6 +80,13 @@ _STATE_PER_JOINT = 5 * 8 + 4
 #: simulator truth: push (3), tip x z, cop x y, normal force, cop margin, trunk tilt,
 #: bar internal force, support (u8), fell (u8 length) + 62 bytes of text.
 _TRUTH = struct.Struct("<11dBB62s")
+#: STATE version 2 (compact, the link's): t, mode, lifecycle, reserved, cmd_seq, cmd_stamp,
+#: wrench stamp (f64 each: times keep their precision), then the four wrench triples in f32.
+_STATE2_FIXED = struct.Struct("<dBBHIdd12f")
+#: version 2 per joint: position, velocity, effort, temperature, sent (f32 each) + flags (u32)
+_STATE2_PER_JOINT = 5 * 4 + 4
+#: version 2 truth: the 11 values in f32, support, fell length, then only the text's bytes.
+_TRUTH2 = struct.Struct("<11fBB")
 _COMMAND_FIXED = struct.Struct("<IId")
 _TELEMETRY_FIXED = struct.Struct("<II")
 _ACK_FIXED = struct.Struct("<BBH")
@@ -262,23 +278,38 @@ def fill_observation(obs: Observation, msg: State, t: float) -> Observation:
     return obs
 
 
-def state_size(n: int, truth: bool) -> int:
-    """Bytes of a STATE message of ``n`` joints."""
-    return HEADER_SIZE + _STATE_FIXED.size + n * _STATE_PER_JOINT + (_TRUTH.size if truth else 0)
+def state_size(n: int, truth: bool, version: int = VERSION, text_bytes: int = 0) -> int:
+    """Bytes of a STATE message of ``n`` joints in ``version`` (1 or 2).
+
+    ``text_bytes`` is the length of the truth text in UTF-8 (version 2 carries only those
+    bytes; version 1 always 62).
+    """
+    if version == 1:
+        return (
+            HEADER_SIZE + _STATE_FIXED.size + n * _STATE_PER_JOINT + (_TRUTH.size if truth else 0)
+        )
+    if version == 2:
+        extra = _TRUTH2.size + text_bytes if truth else 0
+        return HEADER_SIZE + _STATE2_FIXED.size + n * _STATE2_PER_JOINT + extra
+    raise ValueError(f"state version {version}; versions are {STATE_VERSIONS}")
 
 
-def encode_state(msg: State, seq: int, stamp: float) -> bytes:
+def encode_state(msg: State, seq: int, stamp: float, version: int = VERSION) -> bytes:
     """The bytes of ``msg`` with header ``seq`` and ``stamp`` (sender's monotonic s).
 
-    ``truth.fell`` longer than 62 UTF-8 bytes is cut at a character boundary.
+    ``version`` 1 keeps every value in f64 (what recordings store); 2 is the link's compact
+    form (readings in f32, times in f64: :data:`STATE_VERSIONS`). ``truth.fell`` longer than 62
+    UTF-8 bytes is cut at a character boundary.
 
     Raises:
-        ValueError: more than :data:`MAX_JOINTS` joints, or a per-joint array whose shape is
-            not ``(n,)``.
+        ValueError: more than :data:`MAX_JOINTS` joints, a per-joint array whose shape is not
+            ``(n,)``, or an unknown version.
     """
     n = msg.n
     if not 0 <= n <= MAX_JOINTS:
         raise ValueError(f"state of {n} joints; at most {MAX_JOINTS}")
+    if version not in STATE_VERSIONS:
+        raise ValueError(f"state version {version}; versions are {STATE_VERSIONS}")
     arrays: tuple[NDArray[np.generic], ...] = (
         msg.position_rad, msg.velocity_radps, msg.effort_nm, msg.temperature_c, msg.sent_rad,
         msg.error_flags,
@@ -288,46 +319,67 @@ def encode_state(msg: State, seq: int, stamp: float) -> bytes:
         if a.shape != (n,):
             raise ValueError(f"state.{name}: shape {a.shape}, expected ({n},)")
     truth = msg.truth
-    buf = bytearray(state_size(n, truth is not None))
+    fell = _utf8_prefix(truth.fell or "", 62) if truth is not None else b""
+    buf = bytearray(state_size(n, truth is not None, version, len(fell)))
     HEADER.pack_into(
-        buf, 0, MAGIC, STATE, VERSION, FLAG_TRUTH if truth is not None else 0, n,
+        buf, 0, MAGIC, STATE, version, FLAG_TRUTH if truth is not None else 0, n,
         seq & 0xFFFFFFFF, stamp,
     )  # fmt: skip
-    _STATE_FIXED.pack_into(
-        buf, HEADER_SIZE, msg.t, MODE_CODE[msg.mode], LIFECYCLES.index(msg.lifecycle), 0,
-        msg.cmd_seq & 0xFFFFFFFF, msg.cmd_stamp, *msg.force_n, *msg.torque_nm,
-        *msg.raw_force_n, *msg.raw_torque_nm, msg.wrench_stamp,
-    )  # fmt: skip
-    off = HEADER_SIZE + _STATE_FIXED.size
-    block = np.frombuffer(buf, dtype="<f8", count=5 * n, offset=off).reshape(5, n)
+    with np.errstate(over="ignore"):  # version 2: a reading beyond f32's range travels as inf
+        _pack_state(buf, msg, version, fell)
+    return bytes(buf)
+
+
+def _pack_state(buf: bytearray, msg: State, version: int, fell: bytes) -> None:
+    n, truth = msg.n, msg.truth
+    mode, lifecycle = MODE_CODE[msg.mode], LIFECYCLES.index(msg.lifecycle)
+    wrench = (*msg.force_n, *msg.torque_nm, *msg.raw_force_n, *msg.raw_torque_nm)
+    if version == 1:
+        _STATE_FIXED.pack_into(
+            buf, HEADER_SIZE, msg.t, mode, lifecycle, 0, msg.cmd_seq & 0xFFFFFFFF,
+            msg.cmd_stamp, *wrench, msg.wrench_stamp,
+        )  # fmt: skip
+        off, dtype, size = HEADER_SIZE + _STATE_FIXED.size, "<f8", 8
+    else:
+        _STATE2_FIXED.pack_into(
+            buf, HEADER_SIZE, msg.t, mode, lifecycle, 0, msg.cmd_seq & 0xFFFFFFFF,
+            msg.cmd_stamp, msg.wrench_stamp, *np.asarray(wrench, np.float32).tolist(),
+        )  # fmt: skip
+        off, dtype, size = HEADER_SIZE + _STATE2_FIXED.size, "<f4", 4
+    block = np.frombuffer(buf, dtype=dtype, count=5 * n, offset=off).reshape(5, n)
     block[0] = msg.position_rad
     block[1] = msg.velocity_radps
     block[2] = msg.effort_nm
     block[3] = msg.temperature_c
     block[4] = msg.sent_rad
-    off += 40 * n
+    off += 5 * size * n
     np.frombuffer(buf, dtype="<u4", count=n, offset=off)[:] = msg.error_flags
     off += 4 * n
-    if truth is not None:
-        fell = _utf8_prefix(truth.fell or "", 62)
-        _TRUTH.pack_into(
-            buf, off, *truth.push_n, truth.tip_x, truth.tip_z, truth.cop_x, truth.cop_y,
-            truth.normal_force_n, truth.cop_margin_m, truth.trunk_tilt_deg,
-            truth.bar_internal_n, truth.support & 0xFF, len(fell) if truth.fell is not None
-            else 255, fell,
-        )  # fmt: skip
-    return bytes(buf)
+    if truth is None:
+        return
+    values = (
+        *truth.push_n, truth.tip_x, truth.tip_z, truth.cop_x, truth.cop_y, truth.normal_force_n,
+        truth.cop_margin_m, truth.trunk_tilt_deg, truth.bar_internal_n,
+    )  # fmt: skip
+    length = len(fell) if truth.fell is not None else 255
+    if version == 1:
+        _TRUTH.pack_into(buf, off, *values, truth.support & 0xFF, length, fell)
+    else:
+        values32 = np.asarray(values, np.float32).tolist()
+        _TRUTH2.pack_into(buf, off, *values32, truth.support & 0xFF, length)
+        off += _TRUTH2.size
+        buf[off : off + len(fell)] = fell
 
 
 def decode_state(buf: bytes | bytearray | memoryview, n: int) -> tuple[Header, State]:
-    """Header and body of a STATE message of ``n`` joints.
+    """Header and body of a STATE message of ``n`` joints, version 1 or 2 (values in f64).
 
     Raises:
         MessageError: wrong size, magic, schema, version or joint count (more than
             :data:`MAX_JOINTS`, or not ``n``); unknown flags; an unknown mode or lifecycle
             code; a truth text longer than 62 bytes or not UTF-8.
     """
-    h = _header(buf, STATE)
+    h = _header(buf, STATE, STATE_VERSIONS)
     if h.count > MAX_JOINTS:
         raise MessageError(f"state of {h.count} joints; at most {MAX_JOINTS}")
     if h.count != n:
@@ -335,36 +387,57 @@ def decode_state(buf: bytes | bytearray | memoryview, n: int) -> tuple[Header, S
     truth = bool(h.flags & FLAG_TRUTH)
     if h.flags & ~FLAG_TRUTH:
         raise MessageError(f"state: unknown flags 0x{h.flags:04x}")
-    _expect_size(buf, state_size(n, truth), "state")
-    v = _STATE_FIXED.unpack_from(buf, HEADER_SIZE)
-    mode, lifecycle = v[1], v[2]
+    if h.version == 1:
+        _expect_size(buf, state_size(n, truth), "state")
+        v = _STATE_FIXED.unpack_from(buf, HEADER_SIZE)
+        t, mode, lifecycle, cmd_seq, cmd_stamp = v[0], v[1], v[2], v[4], v[5]
+        wrench, wrench_stamp = v[6:18], v[18]
+        off, dtype, size = HEADER_SIZE + _STATE_FIXED.size, "<f8", 8
+    else:
+        text_bytes = 0
+        if truth:
+            at = HEADER_SIZE + _STATE2_FIXED.size + n * _STATE2_PER_JOINT + _TRUTH2.size - 1
+            if len(buf) > at:
+                length = buf[at]
+                if length != 255 and length > 62:
+                    raise MessageError(f"state: truth text length {length} > 62")
+                text_bytes = 0 if length == 255 else length
+        _expect_size(buf, state_size(n, truth, 2, text_bytes), "state")
+        v = _STATE2_FIXED.unpack_from(buf, HEADER_SIZE)
+        t, mode, lifecycle, cmd_seq, cmd_stamp = v[0], v[1], v[2], v[4], v[5]
+        wrench, wrench_stamp = v[7:19], v[6]
+        off, dtype, size = HEADER_SIZE + _STATE2_FIXED.size, "<f4", 4
     if mode >= len(MODES) or lifecycle >= len(LIFECYCLES):
         raise MessageError(f"state: unknown mode {mode} or lifecycle {lifecycle}")
-    off = HEADER_SIZE + _STATE_FIXED.size
-    block = np.frombuffer(buf, dtype="<f8", count=5 * n, offset=off).reshape(5, n)
-    off += 40 * n
+    block = np.frombuffer(buf, dtype=dtype, count=5 * n, offset=off).reshape(5, n)
+    off += 5 * size * n
     flags = np.frombuffer(buf, dtype="<u4", count=n, offset=off).astype(np.uint32)
     off += 4 * n
     msg = State(
-        n, v[0], MODES[mode], LIFECYCLES[lifecycle], v[4], v[5],
-        np.array(v[6:9]), np.array(v[9:12]), np.array(v[12:15]), np.array(v[15:18]), v[18],
+        n, t, MODES[mode], LIFECYCLES[lifecycle], cmd_seq, cmd_stamp,
+        np.array(wrench[0:3], np.float64), np.array(wrench[3:6], np.float64),
+        np.array(wrench[6:9], np.float64), np.array(wrench[9:12], np.float64), wrench_stamp,
         block[0].astype(np.float64), block[1].astype(np.float64),
         block[2].astype(np.float64), block[3].astype(np.float64),
         block[4].astype(np.float64), flags,
     )  # fmt: skip
     if truth:
-        t = _TRUTH.unpack_from(buf, off)
-        fell_len = t[12]
+        if h.version == 1:
+            tv = _TRUTH.unpack_from(buf, off)
+            fell_len, text = tv[12], bytes(tv[13])
+        else:
+            tv = _TRUTH2.unpack_from(buf, off)
+            fell_len, text = tv[12], bytes(buf[off + _TRUTH2.size :])
         if fell_len != 255 and fell_len > 62:
             raise MessageError(f"state: truth text length {fell_len} > 62")
         try:
-            fell = None if fell_len == 255 else bytes(t[13][:fell_len]).decode("utf-8")
+            fell = None if fell_len == 255 else text[:fell_len].decode("utf-8")
         except UnicodeDecodeError as exc:
             raise MessageError(f"state: truth text is not UTF-8: {exc}") from None
         msg.truth = Truth(
-            np.array(t[0:3]), tip_x=t[3], tip_z=t[4], cop_x=t[5], cop_y=t[6],
-            normal_force_n=t[7], cop_margin_m=t[8], trunk_tilt_deg=t[9], bar_internal_n=t[10],
-            support=t[11], fell=fell,
+            np.array(tv[0:3], np.float64), tip_x=tv[3], tip_z=tv[4], cop_x=tv[5], cop_y=tv[6],
+            normal_force_n=tv[7], cop_margin_m=tv[8], trunk_tilt_deg=tv[9],
+            bar_internal_n=tv[10], support=tv[11], fell=fell,
         )  # fmt: skip
     return h, msg
 
