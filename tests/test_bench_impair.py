@@ -6,6 +6,7 @@ import importlib.util
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import pytest
 
@@ -26,7 +27,7 @@ BENCH = _bench()
 
 
 @pytest.mark.parametrize("cond", BENCH.CONDITIONS, ids=lambda c: c.name)
-def test_a_run_whose_brain_never_drove_meets_no_row(cond: object) -> None:
+def test_a_run_whose_brain_never_drove_meets_no_row(cond: Any) -> None:
     """Nothing happened (no hold, no torque-off): without a brain that drove, that is a
     failed start, not a tolerated link."""
     quiet = BENCH.Run(cond, 0, steps=21, rtf=1.0)

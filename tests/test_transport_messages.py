@@ -620,8 +620,8 @@ def test_wrong_magic_version_and_schema(
     if SCHEMA_OF[name] == m.STATE:
         read = m.STATE_VERSIONS
         # the other version's number on this body: its size no longer agrees
-        other = 1 if m.peek_header(valid).version == 2 else 2
-        _rejects(decode, _set(valid, 3, "B", other), "bytes, expected")
+        relabelled = 1 if m.peek_header(valid).version == 2 else 2
+        _rejects(decode, _set(valid, 3, "B", relabelled), "bytes, expected")
     for version in (0, 2, 3, 255):
         if version not in read:
             _rejects(decode, _set(valid, 3, "B", version), "version")
