@@ -115,7 +115,7 @@ def summarise_session(
     duration = float(n * dt)
     if result.followed_time and n:  # ticks may have been lost or merged: the clock's span
         t_col = result.column("t")
-        duration = float(t_col[-1] - t_col[0] + dt)
+        duration = float(round((t_col[-1] - t_col[0]) / dt + 1.0) * dt)  # whole periods
     steps = [
         {
             "start_s": s.start_s,

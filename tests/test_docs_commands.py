@@ -447,7 +447,9 @@ def _split(folder: Path, r: Result) -> None:
     ok(r)
     s = summary(folder, "results/push_forward")
     assert isinstance(s.get("link"), dict), "a split run's summary has a link section"
-    assert s["duration_s"] == 5.0 and steps(folder, "results/push_forward") >= 1
+    # 5 s of the body's clock (a STATE merged at the very end may leave the last period out)
+    assert abs(s["duration_s"] - 5.0) <= 0.0101, s["duration_s"]
+    assert steps(folder, "results/push_forward") >= 1
 
 
 @single("./dev sim --scenario push_forward --realtime --duration 5 --dashboard web")

@@ -140,7 +140,7 @@ def test_split_run_steps_like_the_in_process_run(split_run: dict[str, Any]) -> N
     )
     assert summary["step_count"] >= 3
     assert all(s["direction"] == "forward" for s in summary["steps"])
-    assert summary["duration_s"] == pytest.approx(16.0)
+    assert summary["duration_s"] == pytest.approx(16.0, abs=0.011)  # body time: whole periods
     # paced by the body in real time (16 s of control + bring-up), not lockstep
     assert summary["wall_s"] > 15.0
     print(f"\nsplit {summary['step_count']} steps, in-process {ref['step_count']}")
