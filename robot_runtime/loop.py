@@ -410,6 +410,7 @@ def run_closed_loop(
     t0 = plant.time_s
     # Eq. 1 holds the tip where it starts (no task here); Eq. 2 ignores it
     red_x, red_z = ctrl.re[0] + ctrl.anchor_x, ctrl.re[1]
+    follows = bool(getattr(plant, "follows_time", False))
     wall0 = time.perf_counter()
     try:
         k, fault, fell, fall_t, overruns, held = _loop(
@@ -437,13 +438,13 @@ def run_closed_loop(
             bus_retries,
             on_rate,
             rate_hold_only,
-            ticks is None,
+            follows,
+            follows and ticks is None,
         )
     except BaseException:
         body.estop(plant.time_s - t0, "the loop stopped on an unexpected error")
         raise
     wall = time.perf_counter() - wall0
-    follows = bool(getattr(plant, "follows_time", False))
     if (fault is None and fell is None) or held:
         body.disable(plant.time_s - t0, "end of run" if not held else "end of run after a hold")
     events = [(e.t, e.event, e.reason) for e in body.events]
@@ -487,7 +488,8 @@ def _loop(
     bus_retries: Callable[[], int | None] | None = None,
     on_rate: Callable[[float, RateEvent], None] | None = None,
     rate_hold_only: bool = False,
-    end_by_clock: bool = True,
+    follows: bool = False,
+    end_by_clock: bool = False,
 ) -> tuple[int, str | None, str | None, float | None, int, bool]:
     """The ticks of :func:`run_closed_loop`; returns (ticks run, fault, fall, fall time,
     overruns, held)."""
@@ -502,14 +504,13 @@ def _loop(
     every = max(1, n // 20)
     perf = time.perf_counter_ns
     deadline = last_wall = time.perf_counter()
-    follows = bool(getattr(plant, "follows_time", False))
     end_t = n * dt if end_by_clock else math.inf
     t_prev = math.nan
     k = 0
     for k in range(n):
         t = plant.time_s - t0
         # a plant paced by something else: run until its clock has run the duration
-        if follows and k > 0 and t >= end_t - 0.5 * dt:
+        if k > 0 and t >= end_t - 0.5 * dt:
             break
         catch_up = 0
         if follows and math.isfinite(t_prev):

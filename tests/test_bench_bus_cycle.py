@@ -3,30 +3,21 @@ cycles even when the loaded machine stalls its server process mid-run."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 import pytest
 
+from tests.benchload import load_bench
+
 
 def _bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "bench" / "bus_cycle.py"
-    if str(path.parent) not in sys.path:  # its helper: bench/benchtable.py, by its plain name
-        sys.path.insert(0, str(path.parent))
-    spec = importlib.util.spec_from_file_location("bench_bus_cycle", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("bus_cycle")
 
 
 def test_bare_peer_stays_in_step_through_a_stall_and_never_beats_the_wire(
@@ -78,15 +69,7 @@ def test_bare_peer_stays_in_step_through_a_stall_and_never_beats_the_wire(
 
 
 def _can_bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "bench" / "bus_cycle_can.py"
-    if str(path.parent) not in sys.path:
-        sys.path.insert(0, str(path.parent))
-    spec = importlib.util.spec_from_file_location("bench_bus_cycle_can", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("bus_cycle_can")
 
 
 def test_can_cycle_survives_a_host_stall_of_the_emulator(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -2,25 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 import pytest
 
+from tests.benchload import load_bench
+
 
 def _bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "bench" / "link_impair.py"
-    if str(path.parent) not in sys.path:  # its helper: bench/benchtable.py, by its plain name
-        sys.path.insert(0, str(path.parent))
-    spec = importlib.util.spec_from_file_location("bench_link_impair", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("link_impair")
 
 
 BENCH = _bench()

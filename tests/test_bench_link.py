@@ -3,23 +3,14 @@ can be ended early with its figures so far."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 import threading
-from pathlib import Path
 from types import ModuleType
+
+from tests.benchload import load_bench
 
 
 def _bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "bench" / "link.py"
-    if str(path.parent) not in sys.path:  # its helper: bench/benchtable.py, by its plain name
-        sys.path.insert(0, str(path.parent))
-    spec = importlib.util.spec_from_file_location("bench_link", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("link")
 
 
 def test_bare_timer_keeps_its_period_and_counts_late_cycles() -> None:

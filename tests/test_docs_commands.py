@@ -448,7 +448,8 @@ def _split(folder: Path, r: Result) -> None:
     s = summary(folder, "results/push_forward")
     assert isinstance(s.get("link"), dict), "a split run's summary has a link section"
     # 5 s of the body's clock (a STATE merged at the very end may leave the last period out)
-    assert abs(s["duration_s"] - 5.0) <= 0.0101, s["duration_s"]
+    duration = s["duration_s"]
+    assert isinstance(duration, float) and abs(duration - 5.0) <= 0.0101, duration
     assert steps(folder, "results/push_forward") >= 1
 
 
